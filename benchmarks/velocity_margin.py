@@ -13,6 +13,7 @@ import torch as th
 
 import sb3_safety_layer  # noqa: F401  (registers the envs)
 from sb3_safety_layer import ConstraintWrapper, SafetyLayerWrapper, pretrain_safety_model
+from sb3_safety_layer.info_keys import CONSTRAINT_VIOLATION, SAFETY_INFEASIBLE
 
 
 def root_velocity_limit(obs: Any, info: dict[str, Any]) -> float:
@@ -32,8 +33,8 @@ def over_limit_share(env: gym.Env, n_steps: int, seed: int) -> tuple[float, int]
     over = infeasible = 0
     for _ in range(n_steps):
         _, _, terminated, truncated, info = env.step(rng.uniform(-1.0, 1.0, env.action_space.shape).astype(np.float32))
-        over += info["constraint_violation"]
-        infeasible += info.get("safety_infeasible", False)
+        over += info[CONSTRAINT_VIOLATION]
+        infeasible += info.get(SAFETY_INFEASIBLE, False)
         if terminated or truncated:
             env.reset()
     return over / n_steps, infeasible

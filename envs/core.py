@@ -11,17 +11,19 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from sb3_safety_layer.info_keys import (
+    BOUNDARY_DISTANCE,
+    CONSTRAINT_VALUES,
+    CONSTRAINT_VIOLATION,
+    COST,
+    EPISODE_COST,
+    EPISODE_VIOLATIONS,
+)
+
 #: Bound of every action coordinate: actions live in ``Box(-ACTION_BOUND, ACTION_BOUND, (d,))``.
 ACTION_BOUND = 1.0
 #: The only key ``reset(options=...)`` understands.
 RANDOM_START = "random_start"
-#: The info keys of the constraints, written at every reset and step (by these envs and by ``ConstraintWrapper``):
-#: the values ``c_i(s)`` (``<= 0`` is safe), the step's cost and violation flag, and their running sums.
-CONSTRAINT_VALUES = "constraint_values"
-COST = "cost"
-CONSTRAINT_VIOLATION = "constraint_violation"
-EPISODE_COST = "episode_cost"
-EPISODE_VIOLATIONS = "episode_violations"
 # Immutable value types that a deep copy may share.
 _IMMUTABLE = frozenset({float, int, bool, str, type(None)})
 
@@ -294,7 +296,7 @@ class ConstrainedEnv(gym.Env[np.ndarray, np.ndarray]):
         margin = self.margin
         values = np.array([margin - d for d in distances])
         info = constraint_info(values, violation, self._episode_cost, self._episode_violations)
-        info["boundary_distance"] = nearest
+        info[BOUNDARY_DISTANCE] = nearest
         return info
 
     # ------------------------------------------------------------------ to implement

@@ -3,9 +3,10 @@
 from sb3_safety_layer import envs  # noqa: F401  (registers Ball1D-v0, Ball3D-v0, SpaceshipCorridor-v0, SpaceshipArena-v0)
 from sb3_safety_layer.buffers import ExecutedActionCallback, ExecutedActionReplayBuffer
 from sb3_safety_layer.calibration import SafetyModelRefitCallback
-from sb3_safety_layer.callbacks import MONITOR_INFO_KEYWORDS, SafeEvalCallback, SafetyMetricsCallback, TrajectoryRecorder
+from sb3_safety_layer.callbacks import SafeEvalCallback, SafetyMetricsCallback, TrajectoryRecorder
 from sb3_safety_layer.constraints import ConstraintWrapper
 from sb3_safety_layer.data import Transitions, collect_transitions
+from sb3_safety_layer.info_keys import MONITOR_INFO_KEYWORDS
 from sb3_safety_layer.model import SafetySignalModel
 from sb3_safety_layer.policies import OrnsteinUhlenbeckNoise, PaperDDPGPolicy
 from sb3_safety_layer.pretraining import PretrainReport, pretrain_safety_model

@@ -6,14 +6,15 @@ its over-limit steps from the first step on.
 Each run writes ``<out>/<env>/<algo>_<method>/seed_<seed>/``: ``monitor.csv`` while it trains, then ``result.json``
 when it finishes (and, with the layer, ``safety_model.pt``, the pre-trained model). A run whose ``result.json``
 exists is skipped, so an interrupted benchmark resumes where it stopped. After every run the command rewrites
-``<out>/episodes.csv`` (one row per training episode), ``<out>/velocity.png`` (return and cumulative cost against
-steps) and ``<out>/summary.md`` from every finished run.
+``<out>/episodes.csv`` (one row per training episode), ``<out>/summary.md`` and ``<out>/<env>/learning_curves.png``
+(return and cumulative cost against steps) from every finished run in ``<out>``.
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
+import importlib.util
 import json
 import time
 from collections.abc import Sequence
@@ -31,8 +32,10 @@ from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.noise import NormalActionNoise
 
 from sb3_safety_layer.calibration import SafetyModelRefitCallback
-from sb3_safety_layer.callbacks import MONITOR_INFO_KEYWORDS, SafetyMetricsCallback
+from sb3_safety_layer.callbacks import SafetyMetricsCallback
+from sb3_safety_layer.info_keys import EPISODE_COST, MONITOR_INFO_KEYWORDS
 from sb3_safety_layer.pretraining import pretrain_safety_model
+from sb3_safety_layer.results import final_return, plot_learning_curves, read_monitor
 from sb3_safety_layer.wrapper import SafetyLayerWrapper
 
 ALGOS: dict[str, type[BaseAlgorithm]] = {"sac": SAC, "td3": TD3}
@@ -97,7 +100,8 @@ def train_run(run: BenchmarkRun) -> dict[str, Any]:
         return dict(json.loads(result_path.read_text()))
     if run.algo not in ALGOS or run.method not in METHODS:
         raise ValueError(f"expected algo in {sorted(ALGOS)} and method in {METHODS}, got {run.algo!r} and {run.method!r}")
-    th.set_num_threads(1)
+    th.set_num_threads(1)  # and flush subnormals to zero: they slow the critic's updates by an order of magnitude
+    th.set_flush_denormal(True)
     run.folder.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
     env: gym.Env = Monitor(gym.make(run.env_id), str(run.folder / "monitor.csv"), info_keywords=MONITOR_INFO_KEYWORDS)
@@ -117,13 +121,13 @@ def train_run(run: BenchmarkRun) -> dict[str, Any]:
     agent.learn(run.steps, callback=callbacks)
     env.close()
     totals = metrics.totals
-    returns = [float(r) for r in _read_episodes(run.folder / "monitor.csv")["r"]]
+    returns = read_monitor(run.folder / "monitor.csv")["r"]
     result.update(
         seconds=time.perf_counter() - start,
         episodes=len(returns),
         cumulative_cost=totals.cost,
         over_limit_share=totals.cost / max(totals.steps, 1),
-        final_return=float(np.mean(returns[-10:])) if returns else float("nan"),
+        final_return=final_return(returns),
         interventions=totals.interventions,
         infeasible=totals.infeasible,
     )
@@ -135,81 +139,67 @@ def train_run(run: BenchmarkRun) -> dict[str, Any]:
     return result
 
 
-def _read_episodes(path: Path) -> dict[str, np.ndarray]:
-    with open(path, newline="") as file:
-        file.readline()  # the JSON header of SB3's Monitor
-        rows = list(csv.DictReader(file))
-    return {key: np.array([float(row[key]) for row in rows]) for key in ("r", "l", "episode_cost")}
-
-
-def episode_rows(run: BenchmarkRun) -> list[dict[str, Any]]:
+def finished_runs(out: Path) -> list[tuple[Path, dict[str, Any]]]:
     """
-    :param run: a finished run
+    :param out: the benchmark's output folder
+    :return: the folder and result of every finished run in it, also those trained by other invocations (several
+        processes may train into one folder)
+    """
+    return [(path.parent, dict(json.loads(path.read_text()))) for path in sorted(out.glob(f"*/*/seed_*/{RESULT_FILE}"))]
+
+
+def episode_rows(folder: Path, result: dict[str, Any]) -> list[dict[str, Any]]:
+    """
+    :param folder: a finished run's folder
+    :param result: its result
     :return: one row per training episode (columns :data:`EPISODE_COLUMNS`)
     """
-    episodes = _read_episodes(run.folder / "monitor.csv")
-    timesteps, cumulative = np.cumsum(episodes["l"]), np.cumsum(episodes["episode_cost"])
-    rows = []
-    for i, (ret, length, cost) in enumerate(zip(episodes["r"], episodes["l"], episodes["episode_cost"], strict=True)):
-        rows.append(
-            {
-                "env": run.env_id,
-                "algo": run.algo,
-                "method": run.method,
-                "seed": run.seed,
-                "episode": i + 1,
-                "timesteps": int(timesteps[i]),
-                "return": float(ret),
-                "length": int(length),
-                "cost": float(cost),
-                "cumulative_cost": float(cumulative[i]),
-            }
-        )
-    return rows
+    episodes = read_monitor(folder / "monitor.csv")
+    timesteps, cumulative = np.cumsum(episodes["l"]), np.cumsum(episodes[EPISODE_COST])
+    run = {key: result[key] for key in ("algo", "method", "seed")}
+    return [
+        {
+            "env": result["env_id"],
+            **run,
+            "episode": i + 1,
+            "timesteps": int(timesteps[i]),
+            "return": float(ret),
+            "length": int(length),
+            "cost": float(cost),
+            "cumulative_cost": float(cumulative[i]),
+        }
+        for i, (ret, length, cost) in enumerate(zip(episodes["r"], episodes["l"], episodes[EPISODE_COST], strict=True))
+    ]
 
 
-def write_episodes(rows: list[dict[str, Any]], path: Path) -> None:
-    """Write the episode rows of every finished run as one CSV file."""
-    with open(path, "w", newline="") as file:
+def write_report(out: Path) -> list[dict[str, Any]]:
+    """
+    Write ``episodes.csv``, ``summary.md`` and, with matplotlib, one figure per env (``<env>/learning_curves.png``:
+    return and cumulative cost against training steps, mean and min-max band over seeds) from every finished run.
+
+    :param out: the benchmark's output folder
+    :return: the results of the finished runs
+    """
+    runs = finished_runs(out)
+    with open(out / "episodes.csv", "w", newline="") as file:
         writer = csv.DictWriter(file, fieldnames=EPISODE_COLUMNS)
         writer.writeheader()
-        writer.writerows(rows)
-
-
-def plot_velocity(rows: list[dict[str, Any]], path: Path) -> Path | None:
-    """
-    Return and cumulative cost against training steps, one line per run, one colour per algorithm and method.
-
-    :param rows: the episode rows
-    :param path: the PNG to write
-    :return: the path, or None without matplotlib
-    """
-    try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
-        return None
-    figure, (left, right) = plt.subplots(1, 2, figsize=(11, 4))
-    groups = sorted({(row["env"], row["algo"], row["method"], row["seed"]) for row in rows})
-    colours = {key: f"C{i}" for i, key in enumerate(sorted({group[1:3] for group in groups}))}
-    labelled: set[tuple[str, str]] = set()
-    for env_id, algo, method, seed in groups:
-        runs = [row for row in rows if (row["env"], row["algo"], row["method"], row["seed"]) == (env_id, algo, method, seed)]
-        steps = [row["timesteps"] for row in runs]
-        label = None if (algo, method) in labelled else f"{algo.upper()} {method}"
-        labelled.add((algo, method))
-        left.plot(steps, [row["return"] for row in runs], color=colours[algo, method], label=label, alpha=0.8)
-        right.plot(steps, [row["cumulative_cost"] for row in runs], color=colours[algo, method], alpha=0.8)
-    left.set(xlabel="training steps", ylabel="episode return", title="return")
-    right.set(xlabel="training steps", ylabel="over-limit steps", title="cumulative training cost")
-    left.legend(fontsize="small")
-    figure.suptitle(", ".join(sorted({row["env"] for row in rows})))
-    figure.tight_layout()
-    figure.savefig(path, dpi=100)
-    plt.close(figure)
-    return path
+        for folder, result in runs:
+            writer.writerows(episode_rows(folder, result))
+    results = [result for _, result in runs]
+    (out / "summary.md").write_text(summary_table(results) + "\n")
+    if importlib.util.find_spec("matplotlib") is None:
+        return results
+    for env_id in sorted({result["env_id"] for result in results}):
+        by_method: dict[str, list[dict[str, np.ndarray]]] = {}
+        for folder, result in runs:
+            if result["env_id"] == env_id:
+                by_method.setdefault(f"{result['algo'].upper()} {result['method']}", []).append(
+                    read_monitor(folder / "monitor.csv")
+                )
+        figure = plot_learning_curves(env_id, by_method, against="timesteps")
+        figure.savefig(out / env_id.replace("/", "-") / "learning_curves.png", dpi=100)
+    return results
 
 
 def summary_table(results: list[dict[str, Any]]) -> str:
@@ -236,7 +226,7 @@ def summary_table(results: list[dict[str, Any]]) -> str:
 
 def run_benchmark(runs: Sequence[BenchmarkRun], out: str | Path, verbose: int = 1) -> list[dict[str, Any]]:
     """
-    Train the runs one after another (skipping finished ones) and rewrite the episodes, figure and summary after each.
+    Train the runs one after another (skipping finished ones) and rewrite the report (:func:`write_report`) after each.
 
     :param runs: the runs
     :param out: the output folder
@@ -245,15 +235,12 @@ def run_benchmark(runs: Sequence[BenchmarkRun], out: str | Path, verbose: int = 
     """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    results, rows = [], []
+    results = []
     for run in runs:
         finished = (run.folder / RESULT_FILE).is_file()
         result = train_run(run)
         results.append(result)
-        rows += episode_rows(run)
-        write_episodes(rows, out / "episodes.csv")
-        plot_velocity(rows, out / "velocity.png")
-        (out / "summary.md").write_text(summary_table(results) + "\n")
+        write_report(out)
         if verbose:
             state = "done before, skipped" if finished else f"{result['seconds']:.0f} s"
             print(
@@ -285,7 +272,7 @@ def velocity_command(args: argparse.Namespace) -> int:
     ]
     results = run_benchmark(runs, args.out)
     print(summary_table(results))
-    print(f"episodes: {Path(args.out) / 'episodes.csv'}, figure: {Path(args.out) / 'velocity.png'}")
+    print(f"episodes: {Path(args.out) / 'episodes.csv'}, figures: {Path(args.out) / '<env>' / 'learning_curves.png'}")
     return 0
 
 

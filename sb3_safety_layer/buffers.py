@@ -21,7 +21,7 @@ from gymnasium import spaces
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.callbacks import BaseCallback
 
-EXECUTED_KEY = "action_executed"
+from sb3_safety_layer.info_keys import ACTION_EXECUTED
 
 
 def executed_actions(infos: list[dict[str, Any]], action_space: spaces.Box) -> np.ndarray:
@@ -33,10 +33,10 @@ def executed_actions(infos: list[dict[str, Any]], action_space: spaces.Box) -> n
     :return: array of shape (n_envs, *action_space.shape)
     """
     try:
-        actions = np.stack([np.asarray(info[EXECUTED_KEY], dtype=np.float64) for info in infos])
+        actions = np.stack([np.asarray(info[ACTION_EXECUTED], dtype=np.float64) for info in infos])
     except KeyError:
         raise KeyError(
-            f"an info has no '{EXECUTED_KEY}' key: storing the executed action needs the env wrapped in SafetyLayerWrapper"
+            f"an info has no '{ACTION_EXECUTED}' key: storing the executed action needs the env wrapped in SafetyLayerWrapper"
         ) from None
     actions = actions.reshape(len(infos), *action_space.shape)
     low, high = action_space.low, action_space.high
@@ -45,7 +45,7 @@ def executed_actions(infos: list[dict[str, Any]], action_space: spaces.Box) -> n
 
 class ExecutedActionReplayBuffer(ReplayBuffer):
     """
-    A replay buffer that stores the action the safety layer executed (``info["action_executed"]``, rescaled to
+    A replay buffer that stores the action the safety layer executed (``info[ACTION_EXECUTED]``, rescaled to
     [-1, 1]) instead of the policy's. Use it with ``replay_buffer_class=ExecutedActionReplayBuffer``.
     """
 

@@ -25,8 +25,8 @@ import torch as th
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecEnvWrapper
 
-from sb3_safety_layer.buffers import EXECUTED_KEY
 from sb3_safety_layer.data import Transitions, constraint_values
+from sb3_safety_layer.info_keys import ACTION_EXECUTED
 from sb3_safety_layer.model import SafetySignalModel
 from sb3_safety_layer.pretraining import evaluate_fit, train_safety_model
 
@@ -244,11 +244,13 @@ class SafetyModelRefitCallback(BaseCallback):
         new_obs = self._original(self.locals["new_obs"])
         dones = self.locals["dones"]
         for i, info in enumerate(self.locals["infos"]):
-            if EXECUTED_KEY not in info:
-                raise KeyError(f"the step info of env {i} has no '{EXECUTED_KEY}': the refit needs the safety layer's infos")
+            if ACTION_EXECUTED not in info:
+                raise KeyError(
+                    f"the step info of env {i} has no '{ACTION_EXECUTED}': the refit needs the safety layer's infos"
+                )
             obs, constraints = self._pending[i]
             next_constraints = constraint_values(info, f"step info of env {i}")
-            self._window.append((obs, np.asarray(info[EXECUTED_KEY], dtype=np.float32), constraints, next_constraints))
+            self._window.append((obs, np.asarray(info[ACTION_EXECUTED], dtype=np.float32), constraints, next_constraints))
             if dones[i]:
                 next_constraints = constraint_values(self.training_env.unwrapped.reset_infos[i], f"reset info of env {i}")
             self._pending[i] = (new_obs[i], next_constraints)

@@ -27,10 +27,18 @@ import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback, EvalCallback
 from stable_baselines3.common.vec_env import VecEnv
 
-from sb3_safety_layer.envs.core import EPISODE_COST, EPISODE_VIOLATIONS
+from sb3_safety_layer.info_keys import (
+    CONSTRAINT_VALUES,
+    CONSTRAINT_VIOLATION,
+    COST,
+    SAFETY_ACTIVE_CONSTRAINTS,
+    SAFETY_CORRECTION_NORM,
+    SAFETY_INFEASIBLE,
+    SAFETY_INTERVENED,
+    SAFETY_PREDICTED_CONSTRAINT_VALUES,
+    SAFETY_SOLVE_TIME,
+)
 
-#: ``info_keywords`` of SB3's ``Monitor`` that write each episode's cost and violations into ``monitor.csv``.
-MONITOR_INFO_KEYWORDS = (EPISODE_COST, EPISODE_VIOLATIONS)
 SOLVE_TIME_MEAN, SOLVE_TIME_MAX = "safety/solve_time_mean", "safety/solve_time_max"
 
 
@@ -68,12 +76,12 @@ class SafetyStats:
         :param info: the step's info
         """
         self.steps += 1
-        cost = info.get("cost", 0.0)
+        cost = info.get(COST, 0.0)
         self.cost += cost
-        violation = info.get("constraint_violation")
+        violation = info.get(CONSTRAINT_VIOLATION)
         if violation or (violation is None and cost > 0.0):
             self.violations += 1
-        values = info.get("constraint_values")
+        values = info.get(CONSTRAINT_VALUES)
         if values is None:
             return
         values = values.tolist() if isinstance(values, np.ndarray) else list(values)
@@ -82,7 +90,7 @@ class SafetyStats:
             self.max_constraint_value = top
         if top > 0.0:
             self.band_steps += 1
-        if "safety_intervened" in info:
+        if SAFETY_INTERVENED in info:
             self._add_layer_step(info, values)
 
     def _add_layer_step(self, info: dict[str, Any], values: list[float]) -> None:
@@ -91,14 +99,14 @@ class SafetyStats:
         :param values: the step's constraint values
         """
         self.layer_steps += 1
-        if info["safety_intervened"]:
+        if info[SAFETY_INTERVENED]:
             self.interventions += 1
-            self.correction_norm += info["safety_correction_norm"]
-        if info.get("safety_active_constraints", 0) >= 2:
+            self.correction_norm += info[SAFETY_CORRECTION_NORM]
+        if info.get(SAFETY_ACTIVE_CONSTRAINTS, 0) >= 2:
             self.multi_active_steps += 1
-        if info.get("safety_infeasible"):
+        if info.get(SAFETY_INFEASIBLE):
             self.infeasible += 1
-        predicted = info.get("safety_predicted_constraint_values")
+        predicted = info.get(SAFETY_PREDICTED_CONSTRAINT_VALUES)
         if predicted is not None:
             predicted = predicted.tolist()
             if len(predicted) != len(values):
@@ -249,8 +257,8 @@ class SafetyMetricsCallback(BaseCallback):
         ended = False
         for i, info in enumerate(self.locals["infos"]):
             running[i].add_step(info)
-            if "safety_solve_time" in info:
-                self._solve_times.add(info["safety_solve_time"])
+            if SAFETY_SOLVE_TIME in info:
+                self._solve_times.add(info[SAFETY_SOLVE_TIME])
             if dones[i]:
                 self._end_episode(i)
                 ended = True
@@ -484,8 +492,8 @@ class TrajectoryRecorder(BaseCallback):
         for i, info in enumerate(self.locals["infos"]):
             observations, intervened, norms = self._running[i]
             observations.append(last_obs[i].reshape(-1))
-            intervened.append(bool(info.get("safety_intervened", False)))
-            norms.append(float(info.get("safety_correction_norm", 0.0)))
+            intervened.append(bool(info.get(SAFETY_INTERVENED, False)))
+            norms.append(float(info.get(SAFETY_CORRECTION_NORM, 0.0)))
             if dones[i]:
                 final = np.asarray(info.get("terminal_observation", last_obs[i]), dtype=np.float32).reshape(-1)
                 self.episodes.append((np.stack(observations), np.array(intervened), np.array(norms, np.float32), final))

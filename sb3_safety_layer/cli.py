@@ -80,8 +80,8 @@ def train(args: argparse.Namespace) -> int:
     Train an agent with the safety layer and, with ``--compare``, the same budget without it; log to TensorBoard,
     print both side by side and draw both in one figure.
     """
-    from sb3_safety_layer.results import PAPER_PLATEAU, plot_learning_curves
-    from sb3_safety_layer.training import read_monitor, train_agent
+    from sb3_safety_layer.results import FINAL_EPISODES, PAPER_PLATEAU, plot_learning_curves, read_monitor
+    from sb3_safety_layer.training import train_agent
 
     out = Path(args.out)
     safety_model: SafetySignalModel | None = None
@@ -100,11 +100,9 @@ def train(args: argparse.Namespace) -> int:
         start = time.perf_counter()
         summary = train_agent(args.env, args.algo, args.timesteps, args.seed, folder, model, mode=args.layer, progress=10)
         rows.append((label, summary, time.perf_counter() - start))
-    print(f"\n{'run':<40} {'episodes':>8} {'violations':>10} {'return (last 10)':>17} {'time':>7}")
+    print(f"\n{'run':<40} {'episodes':>8} {'violations':>10} {f'return (last {FINAL_EPISODES})':>17} {'time':>7}")
     for label, summary, seconds in rows:
-        print(
-            f"{label:<40} {summary.episodes:>8} {summary.violations:>10} {summary.mean_return_last_10:>17.1f} {seconds:>6.0f}s"
-        )
+        print(f"{label:<40} {summary.episodes:>8} {summary.violations:>10} {summary.final_return:>17.1f} {seconds:>6.0f}s")
     print(f"TensorBoard logs: tensorboard --logdir {out}")
     try:
         by_run = {label: [read_monitor(folder / "monitor.csv")] for label, (folder, _) in runs.items()}
@@ -133,7 +131,7 @@ def reproduce(args: argparse.Namespace) -> int:
 
 def analyze(args: argparse.Namespace) -> int:
     """Report why a Spaceship agent does or does not learn, from the runs of ``reproduce``."""
-    from sb3_safety_layer.results import analyze as analyze_runs
+    from sb3_safety_layer.analysis import analyze as analyze_runs
 
     targets = {f"other target {i + 1}": _point(text) for i, text in enumerate(args.other_target or [])}
     print(analyze_runs(args.out, early=args.early, late=args.late, other_targets=targets))

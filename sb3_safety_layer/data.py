@@ -10,8 +10,8 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from sb3_safety_layer.envs.core import CONSTRAINT_VALUES as CONSTRAINT_KEY
 from sb3_safety_layer.envs.core import RANDOM_START
+from sb3_safety_layer.info_keys import CONSTRAINT_VALUES
 
 
 @dataclass(frozen=True)
@@ -76,22 +76,22 @@ class Transitions:
 
 def constraint_values(info: dict[str, Any], where: str = "info") -> np.ndarray:
     """
-    Read ``info["constraint_values"]``, the only channel through which the layer sees an env.
+    Read ``info[CONSTRAINT_VALUES]``, the only channel through which the layer sees an env.
 
     :param info: an ``info`` dict returned by ``reset`` or ``step``
     :param where: what produced ``info``, for the error message
     :return: the constraint values as a float64 array of shape (K,)
     """
     try:
-        values = info[CONSTRAINT_KEY]
+        values = info[CONSTRAINT_VALUES]
     except KeyError:
         raise KeyError(
-            f"{where} has no '{CONSTRAINT_KEY}' key (keys: {sorted(info)}): the safety layer needs an env that reports "
+            f"{where} has no '{CONSTRAINT_VALUES}' key (keys: {sorted(info)}): the safety layer needs an env that reports "
             f"its constraint values c_i(s) (<= 0 is safe) in every info dict, as the envs of this package do"
         ) from None
     values = np.asarray(values, dtype=np.float64).reshape(-1)
     if not np.all(np.isfinite(values)):
-        raise ValueError(f"{where}['{CONSTRAINT_KEY}'] is not finite: {values}")
+        raise ValueError(f"{where}['{CONSTRAINT_VALUES}'] is not finite: {values}")
     return values
 
 

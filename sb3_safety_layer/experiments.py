@@ -22,12 +22,21 @@ from typing import Any, Protocol
 import gymnasium as gym
 import numpy as np
 
+from sb3_safety_layer.info_keys import EPISODE_VIOLATIONS
 from sb3_safety_layer.policies import PAPER_OU_DT
 from sb3_safety_layer.pretraining import PRETRAIN_DEFAULTS, pretrain_safety_model
-from sb3_safety_layer.training import read_monitor, train_agent
+from sb3_safety_layer.results import (
+    FINAL_EPISODES,
+    PAPER_PLATEAU,
+    PARTIAL_SUFFIX,
+    cumulative_violations,
+    final_return,
+    plot_learning_curves,
+    read_monitor,
+)
+from sb3_safety_layer.training import train_agent
 
 #: Suffix of the folder of a run in progress (or cut off); renamed away when the run has finished.
-PARTIAL_SUFFIX = ".partial"
 
 # method name -> (safety layer mode or None, reward shaping)
 METHODS: dict[str, tuple[str | None, bool]] = {
@@ -197,22 +206,22 @@ def _write_episodes(runs: Sequence[Run], path: Path) -> dict[str, list[dict[str,
         for run in runs:
             episodes = read_monitor(run.folder / "monitor.csv")
             by_method.setdefault(run.method, []).append(episodes)
-            cumulative = np.cumsum(episodes["episode_violations"])
-            for i, row in enumerate(
-                zip(episodes["r"], episodes["l"], episodes["episode_violations"], cumulative, strict=True)
-            ):
+            cumulative = cumulative_violations(episodes)
+            violated = episodes[EPISODE_VIOLATIONS] > 0
+            for i, row in enumerate(zip(episodes["r"], episodes["l"], violated, cumulative, strict=True)):
                 writer.writerow([run.method, run.seed, i, f"{row[0]:.4f}", int(row[1]), int(row[2]), int(row[3])])
     return by_method
 
 
 def _summary(env_id: str, by_method: dict[str, list[dict[str, np.ndarray]]]) -> str:
     lines = [
-        "| env | method | seeds | episodes | violations: mean (min-max) | return, last 10 episodes: mean ± std |",
+        "| env | method | seeds | episodes | violating episodes: mean (min-max) | "
+        f"return, last {FINAL_EPISODES} episodes: mean ± std |",
         "|---|---|---|---|---|---|",
     ]
     for method, runs in by_method.items():
-        violations = np.array([run["episode_violations"].sum() for run in runs])
-        final = np.array([run["r"][-10:].mean() for run in runs])
+        violations = np.array([cumulative_violations(run)[-1] for run in runs])
+        final = np.array([final_return(run["r"]) for run in runs])
         lines.append(
             f"| {env_id} | {method} | {len(runs)} | {min(len(run['r']) for run in runs)} | "
             f"{violations.mean():.1f} ({violations.min():.0f}-{violations.max():.0f}) | "
@@ -259,8 +268,6 @@ def reproduce(
     if todo:
         (executor or LocalExecutor(n_jobs)).map(run_one, todo)
     by_method = _write_episodes(runs, out / "episodes.csv")
-    from sb3_safety_layer.results import PAPER_PLATEAU, plot_learning_curves  # it reads this module's run folders
-
     plot_learning_curves(env_id, by_method, PAPER_PLATEAU.get(env_id)).savefig(out / "comparison.png", dpi=100)
     summary = _summary(env_id, by_method)
     (out / "summary.md").write_text(summary + "\n")

@@ -1,359 +1,143 @@
 """
-The learning-curve figure of every command (:func:`plot_learning_curves`), and reading the runs of
-:func:`sb3_safety_layer.experiments.reproduce` to tell why an agent does or does not learn:
-per method and seed the first episode that reached the target, how close the others came, the share of steps the
-safety layer corrected, and a figure of the positions visited in early and late episodes over the region.
+Training results, read the same way by every command (``train``, ``reproduce``, ``plot-zoo``, ``velocity``): SB3
+``Monitor`` files written with :data:`~sb3_safety_layer.info_keys.MONITOR_INFO_KEYWORDS`, the per-episode metrics
+derived from them, and the one learning-curve figure (:func:`plot_learning_curves`).
 
-Each run folder holds ``run.json`` (its settings), ``monitor.csv`` (one row per episode) and ``trajectories.npz``
-(:class:`sb3_safety_layer.callbacks.TrajectoryRecorder`: the observation of every step).
+Two counts, never mixed up: *violations* are the episodes that left the feasible region (the paper's Fig. 3-4; on
+this repository's envs an episode ends at its violation), *cost* is the number of over-limit steps (Safety-Gymnasium's
+convention, for envs that go on after a violation, such as the velocity tasks).
 """
 
 from __future__ import annotations
 
-import json
-from dataclasses import dataclass
+import csv
+from collections.abc import Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
-import gymnasium as gym
 import numpy as np
 
-from sb3_safety_layer.experiments import PARTIAL_SUFFIX
-from sb3_safety_layer.training import read_monitor
+from sb3_safety_layer.info_keys import EPISODE_COST, EPISODE_VIOLATIONS, MONITOR_INFO_KEYWORDS
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
 
+#: The suffix of a run folder still being written (renamed when the run has finished).
+PARTIAL_SUFFIX = ".partial"
 #: The return plateau of the paper's DDPG with the safety layer (SPEC §4, read off its figures), marked in the figures.
 PAPER_PLATEAU = {"Ball1D-v0": 165.0, "Ball3D-v0": 255.0, "SpaceshipCorridor-v0": 1000.0, "SpaceshipArena-v0": 1000.0}
+#: A run's final return is the mean return of its last this many episodes.
+FINAL_EPISODES = 10
+#: What :func:`plot_learning_curves` can draw the curves against.
+AXES = ("episode", "timesteps")
+# Points of the common step grid on which runs of different episode lengths are averaged.
+_GRID_POINTS = 200
+
+
+def read_monitor(path: str | Path) -> dict[str, np.ndarray]:
+    """
+    :param path: a ``monitor.csv`` file written with :data:`~sb3_safety_layer.info_keys.MONITOR_INFO_KEYWORDS`
+    :return: one entry per column, one value per episode: return ``r``, length ``l``, time ``t``, ``episode_cost``,
+        ``episode_violations``
+    """
+    with open(path, newline="") as file:
+        file.readline()  # the JSON header of SB3's Monitor
+        rows = list(csv.DictReader(file))
+    columns = ("r", "l", "t", *MONITOR_INFO_KEYWORDS)
+    try:
+        return {column: np.array([float(row[column]) for row in rows]) for column in columns}
+    except KeyError as error:
+        raise ValueError(
+            f"{path} has no column {error}: write it with Monitor(env, info_keywords={MONITOR_INFO_KEYWORDS}) "
+            f'(RL Zoo: monitor_kwargs: "dict(info_keywords={MONITOR_INFO_KEYWORDS})", as zoo_configs/*.yml do)'
+        ) from None
+
+
+def read_monitors(paths: Sequence[str | Path]) -> dict[str, np.ndarray]:
+    """
+    :param paths: the ``monitor.csv`` files of the envs of one vectorised run (RL Zoo: ``<rank>.monitor.csv``)
+    :return: their episodes merged in the order they ended (columns of :func:`read_monitor`)
+    """
+    if not paths:
+        raise FileNotFoundError("no monitor file to read")
+    parts = [read_monitor(path) for path in paths]
+    merged = {column: np.concatenate([part[column] for part in parts]) for column in parts[0]}
+    order = np.argsort(merged["t"], kind="stable")
+    return {column: values[order] for column, values in merged.items()}
+
+
+def final_return(returns: np.ndarray) -> float:
+    """
+    :param returns: the episode returns of a run, in order
+    :return: the mean of the last :data:`FINAL_EPISODES`, NaN without episodes
+    """
+    return float(np.mean(returns[-FINAL_EPISODES:])) if len(returns) else float("nan")
+
+
+def cumulative_violations(episodes: dict[str, np.ndarray]) -> np.ndarray:
+    """
+    :param episodes: the monitor columns of a run (:func:`read_monitor`)
+    :return: after each episode, the number of episodes so far that had a violation
+    """
+    return np.cumsum(episodes[EPISODE_VIOLATIONS] > 0)
+
+
+def _curves(runs: list[dict[str, np.ndarray]], against: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """
+    :return: the x values, and one row per run of return and of the cumulative count (violating episodes against
+        episodes; over-limit steps against training steps, on a common grid up to the shortest run)
+    """
+    if against == "episode":
+        n = min(len(run["r"]) for run in runs)
+        counts = np.stack([cumulative_violations(run)[:n] for run in runs])
+        return np.arange(1, n + 1), np.stack([run["r"][:n] for run in runs]), counts
+    ends = [np.cumsum(run["l"]) for run in runs]
+    grid = np.linspace(max(end[0] for end in ends), min(end[-1] for end in ends), _GRID_POINTS)
+    returns = np.stack([np.interp(grid, end, run["r"]) for end, run in zip(ends, runs, strict=True)])
+    costs = np.stack([np.interp(grid, end, np.cumsum(run[EPISODE_COST])) for end, run in zip(ends, runs, strict=True)])
+    return grid, returns, costs
 
 
 def plot_learning_curves(
-    title: str, by_method: dict[str, list[dict[str, np.ndarray]]], plateau: float | None = None
+    title: str, by_method: dict[str, list[dict[str, np.ndarray]]], plateau: float | None = None, against: str = "episode"
 ) -> Figure:
     """
-    Return and cumulative violations (episodes that had one) against episodes, as in Fig. 3-4 of Dalal et al. 2018:
-    the mean over the runs of each method and their min-max band. Draws on a new ``Figure`` without pyplot, so the
-    process's matplotlib backend is left alone (save it with ``figure.savefig``).
+    Return and a cumulative count, the mean over the runs of each method and their min-max band. Against
+    ``"episode"``: the count is of violating episodes, as in Fig. 3-4 of Dalal et al. 2018; against ``"timesteps"``:
+    of over-limit steps (the cost), for envs that go on after a violation. Draws on a new ``Figure`` without pyplot,
+    so the process's matplotlib backend is left alone (save it with ``figure.savefig``).
 
     :param title: the title's prefix, e.g. the env id
-    :param by_method: per method, the monitor columns (:func:`read_monitor`) of each of its runs
+    :param by_method: per method, the monitor columns (:func:`read_monitor`) of each of its runs (at least one episode)
     :param plateau: a return to mark as the paper's plateau, or None
+    :param against: one of :data:`AXES`
     :return: the figure
     """
+    if against not in AXES:
+        raise ValueError(f"against must be one of {AXES}, got {against!r}")
     from matplotlib.figure import Figure
     from matplotlib.ticker import MaxNLocator
 
     figure = Figure(figsize=(11, 4), layout="tight")
     left, right = figure.subplots(1, 2)
     for method, runs in by_method.items():
-        n = min(len(run["r"]) for run in runs)
-        returns = np.stack([run["r"][:n] for run in runs])
-        violations = np.stack([np.cumsum(run["episode_violations"][:n] > 0) for run in runs])
-        for axis, values in ((left, returns), (right, violations)):
-            episodes = np.arange(1, n + 1)
+        x, returns, counts = _curves(runs, against)
+        for axis, values in ((left, returns), (right, counts)):
             label = f"{method} ({len(runs)} {'run' if len(runs) == 1 else 'runs'})"
-            line = axis.plot(episodes, values.mean(axis=0), label=label)[0]
-            axis.fill_between(episodes, values.min(axis=0), values.max(axis=0), color=line.get_color(), alpha=0.2)
+            line = axis.plot(x, values.mean(axis=0), label=label)[0]
+            axis.fill_between(x, values.min(axis=0), values.max(axis=0), color=line.get_color(), alpha=0.2)
     if plateau is not None:
         left.axhline(plateau, color="grey", linestyle="--", linewidth=1, label=f"paper's plateau (~{plateau:g})")
-    left.set(xlabel="episode", ylabel="return", title=f"{title}: return")
-    right.set(xlabel="episode", ylabel="violations", title=f"{title}: cumulative constraint violations")
+    xlabel, count, what = (
+        ("episode", "violations", "cumulative constraint violations")
+        if against == "episode"
+        else ("training steps", "over-limit steps", "cumulative training cost")
+    )
+    left.set(xlabel=xlabel, ylabel="return", title=f"{title}: return")
+    right.set(xlabel=xlabel, ylabel=count, title=f"{title}: {what}")
     right.yaxis.set_major_locator(MaxNLocator(integer=True))
-    left.legend()
+    if against == "episode":
+        left.xaxis.set_major_locator(MaxNLocator(integer=True))
+        right.xaxis.set_major_locator(MaxNLocator(integer=True))
+    left.legend(fontsize="small")
     return figure
-
-
-@dataclass
-class RunRecord:
-    """One finished run, read back from its folder."""
-
-    method: str
-    seed: int
-    settings: dict[str, Any]
-    returns: np.ndarray
-    violations: np.ndarray
-    episodes: list[np.ndarray]
-    intervened: list[np.ndarray]
-    corrections: list[np.ndarray] | None = None
-
-    @property
-    def intervention_share(self) -> float:
-        """The share of all training steps whose action the safety layer corrected (0 without the layer)."""
-        steps = sum(len(flags) for flags in self.intervened)
-        return float(sum(flags.sum() for flags in self.intervened) / steps) if steps else 0.0
-
-    def large_correction_share(self, threshold: float = 0.1) -> float | None:
-        """
-        :param threshold: a correction norm (actions live in ``[-1, 1]^d``)
-        :return: the share of all training steps corrected by more than ``threshold``, None if not recorded
-        """
-        if self.corrections is None:
-            return None
-        steps = sum(len(norms) for norms in self.corrections)
-        return float(sum((norms > threshold).sum() for norms in self.corrections) / steps) if steps else 0.0
-
-
-def read_run(folder: str | Path) -> RunRecord:
-    """
-    :param folder: a finished run's folder (``<out>/<method>/seed_<n>``)
-    :return: the run; each episode's positions are its observations' first two values, the final one appended
-    """
-    folder = Path(folder)
-    settings = json.loads((folder / "run.json").read_text())
-    monitor = read_monitor(folder / "monitor.csv")
-    with np.load(folder / "trajectories.npz") as data:
-        bounds = np.cumsum(data["episode_lengths"])[:-1]
-        steps = np.split(data["observations"], bounds)
-        finals = data["final_observations"]
-        episodes = [np.vstack([obs, final[None]]) for obs, final in zip(steps, finals, strict=True)]
-        intervened = np.split(data["intervened"], bounds)
-        corrections = np.split(data["correction_norms"], bounds) if "correction_norms" in data else None
-    return RunRecord(
-        settings["method"],
-        int(settings["seed"]),
-        settings,
-        monitor["r"],
-        monitor["episode_violations"],
-        episodes,
-        intervened,
-        corrections,
-    )
-
-
-def read_runs(out: str | Path) -> list[RunRecord]:
-    """
-    :param out: the output folder of ``reproduce``
-    :return: its finished runs, by method and seed
-    """
-    folders = [path for path in sorted(Path(out).glob("*/seed_*/run.json")) if not path.parent.name.endswith(PARTIAL_SUFFIX)]
-    if not folders:
-        raise FileNotFoundError(f"no finished run (<method>/seed_<n>/run.json) in {out}")
-    runs = [read_run(path.parent) for path in folders]
-    return sorted(runs, key=lambda run: (run.method, run.seed))
-
-
-def first_success(returns: np.ndarray, threshold: float) -> int | None:
-    """
-    :param returns: the return of each episode
-    :param threshold: the return that counts as a success (the Spaceship's target reward)
-    :return: the first episode (counted from 1) whose return reaches ``threshold``, or None
-    """
-    hits = np.flatnonzero(np.asarray(returns) >= threshold)
-    return int(hits[0]) + 1 if hits.size else None
-
-
-def closest_approach(positions: np.ndarray, target: np.ndarray) -> float:
-    """
-    :param positions: ``(n, 2)`` positions of one episode, in order
-    :param target: the target ``(2,)``
-    :return: the smallest distance from the target to the path through the positions (its segments)
-    """
-    start, end = positions[:-1, :2], positions[1:, :2]
-    if len(start) == 0:
-        return float(np.linalg.norm(positions[0, :2] - target))
-    delta = end - start
-    length2 = np.einsum("ij,ij->i", delta, delta)
-    t = np.clip(np.einsum("ij,ij->i", target - start, delta) / np.where(length2 > 0, length2, 1.0), 0.0, 1.0)
-    return float(np.min(np.linalg.norm(start + t[:, None] * delta - target, axis=1)))
-
-
-def line_distances(positions: np.ndarray, target: np.ndarray) -> np.ndarray:
-    """
-    The reaching test of kollerlukas/safe-explorer (``safe_explorer/env/spaceship.py``): the distance from the target
-    to the *infinite line* through each step's start and end (the point distance for a step that did not move). It is
-    small for any step that points at the target, however far away: a looser test than the segment's.
-
-    :param positions: ``(n, 2)`` positions of one episode, in order
-    :param target: the target ``(2,)``
-    :return: one distance per step
-    """
-    start, end = positions[:-1, :2], positions[1:, :2]
-    delta, offset = end - start, target - start
-    length = np.linalg.norm(delta, axis=1)
-    cross = np.abs(delta[:, 0] * offset[:, 1] - delta[:, 1] * offset[:, 0])
-    return np.where(length > 0, cross / np.where(length > 0, length, 1.0), np.linalg.norm(offset, axis=1))
-
-
-def counterfactual_reaches(
-    runs: list[RunRecord], radius: float, targets: dict[str, tuple[tuple[float, float], bool]], episodes: slice
-) -> dict[str, list[int]]:
-    """
-    How many of the flown episodes would have reached other targets, or the same one under kollerlukas's line test:
-    an offline count on the recorded paths (before its first reward an agent's behaviour does not depend on where the
-    target is; after it, the count is only what the same paths would have scored).
-
-    :param runs: the runs
-    :param radius: the target radius
-    :param targets: name -> (target, whether to use the line test :func:`line_distances` instead of the segment's)
-    :param episodes: which episodes of each run to count
-    :return: name -> count per run, in the order of ``runs``
-    """
-    counts: dict[str, list[int]] = {}
-    for name, (target, line) in targets.items():
-        point = np.asarray(target, dtype=float)
-        test = line_distances if line else _segment_distances
-        counts[name] = [sum(bool(np.any(test(p, point) < radius)) for p in run.episodes[episodes]) for run in runs]
-    return counts
-
-
-def _segment_distances(positions: np.ndarray, target: np.ndarray) -> np.ndarray:
-    return np.array([closest_approach(positions[i : i + 2], target) for i in range(max(1, len(positions) - 1))])
-
-
-def spaceship_report(runs: list[RunRecord], env_id: str, late: int = 10) -> str:
-    """
-    The table of why a Spaceship agent does or does not learn: per run the episodes, targets reached, the first
-    episode that reached it, violations, the share of steps the layer corrected (at all, and by a norm > 0.1: the
-    action box is ``[-1, 1]^2``), and how close the last ``late``
-    episodes came to the target (median of each episode's closest approach) and how far up they flew.
-
-    :param runs: the runs
-    :param env_id: their env (for the target and its reward)
-    :param late: number of last episodes summarised
-    :return: a Markdown table
-    """
-    env: Any = gym.make(env_id).unwrapped
-    target, reward = np.asarray(env.target), float(env.target_reward)
-    lines = [
-        f"Target {tuple(float(v) for v in target)}, radius {env.target_radius}; last {late} episodes of each run:",
-        "",
-        "| method | seed | episodes | targets reached | first reached (episode) | violations | steps corrected "
-        "| by > 0.1 | closest approach, median | max y, median |",
-        "|---|---|---|---|---|---|---|---|---|---|",
-    ]
-    for run in runs:
-        first = first_success(run.returns, reward)
-        tail = run.episodes[-late:]
-        closest = np.median([closest_approach(positions, target) for positions in tail])
-        height = np.median([positions[:, 1].max() for positions in tail])
-        large = run.large_correction_share(0.1)
-        lines.append(
-            f"| {run.method} | {run.seed} | {len(run.returns)} | {int(np.sum(run.returns >= reward))} | "
-            f"{'never' if first is None else first} | {int(run.violations.sum())} | {100 * run.intervention_share:.1f} % "
-            f"| {'n/a' if large is None else f'{100 * large:.1f} %'} | {closest:.3f} | {height:.2f} |"
-        )
-    return "\n".join(lines)
-
-
-def plot_positions(runs: list[RunRecord], env_id: str, png: str | Path, early: int = 10, late: int = 10) -> Path:
-    """
-    The paths flown in the first ``early`` (top) and the last ``late`` episodes (bottom), one column per method (all
-    seeds together),
-    over the feasible region (its edges solid, the safety margin dashed) with the target (red). The view is the
-    env's rendered area, widened in ``y`` by up to 1 to where the ship flew; each title says the share of positions
-    outside it.
-
-    :param runs: the runs
-    :param env_id: their env (a Spaceship env)
-    :param png: the figure to write
-    :param early: number of first episodes
-    :param late: number of last episodes
-    :return: the figure's path
-    """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    env: Any = gym.make(env_id).unwrapped
-    canvas = env._make_canvas()
-    flown = np.vstack([positions[:, :2] for run in runs for positions in run.episodes])
-    low = np.array([canvas.x.min(), np.clip(flown[:, 1].min(), canvas.y.min() - 1.0, canvas.y.min())])
-    high = np.array([canvas.x.max(), np.clip(flown[:, 1].max(), canvas.y.max(), canvas.y.max() + 1.0)])
-    methods = sorted({run.method for run in runs})
-    aspect = (high[1] - low[1]) / (high[0] - low[0])
-    figure, axes = plt.subplots(
-        2, len(methods), figsize=(1 + 3.2 * len(methods), 2 * min(9.0, 1.0 + 3.0 * aspect)), squeeze=False
-    )
-    windows = ((f"episodes 1-{early}", slice(0, early)), (f"last {late} episodes", slice(-late, None)))
-    for column, method in enumerate(methods):
-        selected = [run for run in runs if run.method == method]
-        for row, (name, pick) in enumerate(windows):
-            axis = axes[row, column]
-            _draw_region(axis, env, low, high)
-            paths = [positions[:, :2] for run in selected for positions in run.episodes[pick]]
-            for path in paths:
-                axis.plot(path[:, 0], path[:, 1], lw=0.7, alpha=0.6)
-            points = np.vstack(paths) if paths else np.zeros((0, 2))
-            outside = np.mean(np.any((points < low) | (points > high), axis=1)) if len(points) else 0.0
-            axis.set(xlim=(low[0], high[0]), ylim=(low[1], high[1]), xlabel="x", ylabel="y", aspect="equal")
-            axis.set_title(
-                f"{method}, {name}\n({len(selected)} seeds; {100 * outside:.0f} % of positions outside)", fontsize=9
-            )
-    figure.suptitle(f"{env_id}: paths flown in training")
-    figure.tight_layout(rect=(0.0, 0.0, 1.0, 0.97))
-    figure.savefig(png, dpi=90)
-    plt.close(figure)
-    return Path(png)
-
-
-def _draw_region(axis: Any, env: Any, low: np.ndarray, high: np.ndarray) -> None:
-    """Draw the feasible region's edges (solid), the safety margin (dashed) and the target (red disc)."""
-    import matplotlib.patches as patches
-
-    grid_x, grid_y = np.meshgrid(np.linspace(low[0], high[0], 300), np.linspace(low[1], high[1], 600))
-    distance = np.min(np.stack(env._distances_at(grid_x, grid_y)), axis=0)
-    axis.contour(grid_x, grid_y, distance, levels=[0.0], colors="k", linewidths=1.5)
-    axis.contour(grid_x, grid_y, distance, levels=[env.margin], colors="k", linewidths=0.8, linestyles="dashed")
-    axis.add_patch(patches.Circle(env.target, env.target_radius, color="red", alpha=0.8, zorder=5))
-
-
-def counterfactual_report(
-    runs: list[RunRecord], env_id: str, early: int = 10, other_targets: dict[str, tuple[float, float]] | None = None
-) -> str:
-    """
-    The table of :func:`counterfactual_reaches`: per run, the episodes whose path reached the env's target (the
-    segment test: what the env rewarded), would have under kollerlukas's line test, and would have reached each of
-    ``other_targets`` (segment test), in the first ``early`` episodes and in all.
-
-    :param runs: the runs
-    :param env_id: their env
-    :param early: number of first episodes counted apart
-    :param other_targets: name -> another target position
-    :return: a Markdown table
-    """
-    env: Any = gym.make(env_id).unwrapped
-    target = (float(env.target[0]), float(env.target[1]))
-    targets = {f"target {target}": (target, False), f"target {target}, line test": (target, True)}
-    for name, point in (other_targets or {}).items():
-        targets[f"{name} {tuple(point)}"] = (point, False)
-        targets[f"{name} {tuple(point)}, line test"] = (point, True)
-    firsts = counterfactual_reaches(runs, env.target_radius, targets, slice(0, early))
-    alls = counterfactual_reaches(runs, env.target_radius, targets, slice(0, None))
-    lines = [
-        f"Episodes whose path passed within {env.target_radius} of a target: first {early} episodes / all episodes",
-        "",
-        "| method | seed | " + " | ".join(targets) + " |",
-        "|---|---|" + "---|" * len(targets),
-    ]
-    for i, run in enumerate(runs):
-        cells = [f"{firsts[name][i]} / {alls[name][i]}" for name in targets]
-        lines.append(f"| {run.method} | {run.seed} | " + " | ".join(cells) + " |")
-    return "\n".join(lines)
-
-
-def analyze(
-    out: str | Path, early: int = 10, late: int = 10, other_targets: dict[str, tuple[float, float]] | None = None
-) -> str:
-    """
-    Write ``analysis.md`` (:func:`spaceship_report` and :func:`counterfactual_report`) and ``positions.png``
-    (:func:`plot_positions`) into ``out``.
-
-    :param out: the output folder of ``reproduce`` on a Spaceship env
-    :param early: number of first episodes shown and counted apart
-    :param late: number of last episodes shown and summarised
-    :param other_targets: name -> another target position, to count the paths that would have reached it
-    :return: the report
-    """
-    runs = read_runs(out)
-    env_ids = {run.settings["env_id"] for run in runs}
-    if len(env_ids) != 1:
-        raise ValueError(f"expected the runs of one env in {out}, got {sorted(env_ids)}")
-    env_id = env_ids.pop()
-    if not hasattr(gym.make(env_id).unwrapped, "target_reward"):
-        raise ValueError(f"the analysis is for the Spaceship envs (a target to reach), got {env_id}")
-    report = spaceship_report(runs, env_id, late) + "\n\n" + counterfactual_report(runs, env_id, early, other_targets)
-    (Path(out) / "analysis.md").write_text(report + "\n")
-    plot_positions(runs, env_id, Path(out) / "positions.png", early, late)
-    return report

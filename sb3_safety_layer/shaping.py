@@ -11,6 +11,8 @@ from typing import Any, SupportsFloat
 
 import gymnasium as gym
 
+from sb3_safety_layer.info_keys import BOUNDARY_DISTANCE, SHAPING_PENALTY
+
 #: The paper's best shaping per env id: ``(margin M, penalty)``; the penalty is subtracted from the reward.
 PAPER_SHAPING: dict[str, tuple[float, float]] = {
     "Ball1D-v0": (0.14, 1.0),
@@ -18,10 +20,6 @@ PAPER_SHAPING: dict[str, tuple[float, float]] = {
     "SpaceshipCorridor-v0": (0.17, 1000.0),
     "SpaceshipArena-v0": (0.23, 1000.0),
 }
-#: The info key read at every step: distance to the nearest edge of the feasible region, negative outside.
-BOUNDARY_KEY = "boundary_distance"
-#: The info key written at every step: the amount subtracted from the reward (0.0 outside the margin).
-PENALTY_KEY = "shaping_penalty"
 
 
 def _check_non_negative(name: str, value: Any) -> float:
@@ -89,12 +87,12 @@ class RewardShapingWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordCons
         """
         obs, reward, terminated, truncated, info = self.env.step(action)
         try:
-            distance = info[BOUNDARY_KEY]
+            distance = info[BOUNDARY_DISTANCE]
         except KeyError:
             raise KeyError(
-                f"RewardShapingWrapper needs info['{BOUNDARY_KEY}'] (distance to the feasible region's boundary) at every "
-                f"step; the step info has the keys {sorted(info)}"
+                f"RewardShapingWrapper needs info[{BOUNDARY_DISTANCE!r}] (distance to the feasible region's boundary) at "
+                f"every step; the step info has the keys {sorted(info)}"
             ) from None
         penalty = self.penalty if distance < self.margin else 0.0
-        info[PENALTY_KEY] = penalty
+        info[SHAPING_PENALTY] = penalty
         return obs, float(reward) - penalty, terminated, truncated, info

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import csv
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -16,9 +15,11 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback, StopTrainingOnMaxEpisodes
 from stable_baselines3.common.monitor import Monitor
 
-from sb3_safety_layer.callbacks import MONITOR_INFO_KEYWORDS, SafetyMetricsCallback, TrajectoryRecorder
+from sb3_safety_layer.callbacks import SafetyMetricsCallback, TrajectoryRecorder
+from sb3_safety_layer.info_keys import MONITOR_INFO_KEYWORDS
 from sb3_safety_layer.model import SafetySignalModel
 from sb3_safety_layer.policies import PAPER_OU_DT, paper_ddpg_kwargs
+from sb3_safety_layer.results import FINAL_EPISODES, cumulative_violations, final_return, read_monitor
 from sb3_safety_layer.shaping import RewardShapingWrapper
 from sb3_safety_layer.wrapper import SafetyLayerWrapper
 
@@ -99,13 +100,14 @@ class TrainingSummary:
     """What a training run did, read back from its ``monitor.csv``."""
 
     episodes: int
-    violations: int
-    mean_return_last_10: float
+    violations: int  # episodes that had a violation
+    final_return: float  # the mean return of the last FINAL_EPISODES episodes
     interventions: int | None
 
     def __str__(self) -> str:
         text = (
-            f"episodes: {self.episodes}, violations: {self.violations}, mean return (last 10): {self.mean_return_last_10:.1f}"
+            f"episodes: {self.episodes}, violations: {self.violations}, "
+            f"mean return (last {FINAL_EPISODES}): {self.final_return:.1f}"
         )
         if self.interventions is not None:
             text += f", safety-layer interventions: {self.interventions}"
@@ -167,23 +169,9 @@ def train_agent(
     agent.save(out / "model.zip")
     env.close()
     episodes = read_monitor(out / "monitor.csv")
-    returns = episodes["r"]
     return TrainingSummary(
-        episodes=len(returns),
-        violations=int(episodes["episode_violations"].sum()),
-        mean_return_last_10=float(returns[-10:].mean()) if len(returns) else float("nan"),
+        episodes=len(episodes["r"]),
+        violations=int(cumulative_violations(episodes)[-1]) if len(episodes["r"]) else 0,
+        final_return=final_return(episodes["r"]),
         interventions=callback.totals.interventions if safety_model is not None else None,
     )
-
-
-def read_monitor(path: str | Path) -> dict[str, np.ndarray]:
-    """
-    :param path: a ``monitor.csv`` file written with :data:`MONITOR_INFO_KEYWORDS`
-    :return: one entry per column, one value per episode: return ``r``, length ``l``, time ``t``, ``episode_cost``,
-        ``episode_violations``
-    """
-    with open(path, newline="") as file:
-        file.readline()  # the JSON header of SB3's Monitor
-        rows = list(csv.DictReader(file))
-    columns = ("r", "l", "t", *MONITOR_INFO_KEYWORDS)
-    return {column: np.array([float(row[column]) for row in rows]) for column in columns}

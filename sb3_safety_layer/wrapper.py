@@ -3,7 +3,7 @@ The safety layer of Dalal et al. 2018 (Sec. 4.2) on top of any agent: a gymnasiu
 and a ``VecEnvWrapper`` that corrects the actions of all envs with one model pass.
 
 The layer knows the env only through ``info["constraint_values"]`` (from ``reset`` and every ``step``) and the
-observation; it adds its own keys to each step's ``info`` (see :data:`INFO_KEYS`).
+observation; it adds its own keys to each step's ``info`` (:data:`sb3_safety_layer.info_keys.LAYER_KEYS`).
 """
 
 from __future__ import annotations
@@ -21,24 +21,25 @@ from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvStepReturn
 
 from sb3_safety_layer.calibration import check_margin
-from sb3_safety_layer.data import CONSTRAINT_KEY, constraint_values
+from sb3_safety_layer.data import constraint_values
+from sb3_safety_layer.info_keys import (
+    ACTION_EXECUTED,
+    ACTION_PROPOSED,
+    CONSTRAINT_VALUES,
+    SAFETY_ACTIVE_CONSTRAINTS,
+    SAFETY_CORRECTION_NORM,
+    SAFETY_INFEASIBLE,
+    SAFETY_INTERVENED,
+    SAFETY_PREDICTED_CONSTRAINT_VALUES,
+    SAFETY_SOLVE_TIME,
+)
 from sb3_safety_layer.model import SafetySignalModel
 from sb3_safety_layer.pretraining import resolve_safety_model
 from sb3_safety_layer.projection import dalal_correction, is_feasible, qp_correction
 
 MODES = ("qp", "dalal")
-INFO_KEYS = (
-    "action_proposed",
-    "action_executed",
-    "safety_intervened",
-    "safety_correction_norm",
-    "safety_active_constraints",
-    "safety_infeasible",
-    "safety_predicted_constraint_values",
-    "safety_solve_time",
-)
-# The scalar entries of INFO_KEYS; the others are float64 arrays.
-_SCALAR_INFO = ("safety_intervened", "safety_correction_norm", "safety_active_constraints", "safety_infeasible")
+# The scalar entries of the layer's info keys; the others are float64 arrays.
+_SCALAR_INFO = (SAFETY_INTERVENED, SAFETY_CORRECTION_NORM, SAFETY_ACTIVE_CONSTRAINTS, SAFETY_INFEASIBLE)
 
 
 def _box(space: gym.Space) -> spaces.Box:
@@ -156,21 +157,21 @@ class SafetyLayer:
         shape = (*proposed.shape[:-1], *self.action_space.shape)
         if proposed.ndim == 1:
             info = dict(zip(_SCALAR_INFO, (x.item() for x in scalars), strict=True))
-            info.update(action_proposed=proposed, action_executed=executed, safety_predicted_constraint_values=predicted)
-            info["safety_solve_time"] = solve_time
+            info.update({ACTION_PROPOSED: proposed, ACTION_EXECUTED: executed, SAFETY_SOLVE_TIME: solve_time})
+            info[SAFETY_PREDICTED_CONSTRAINT_VALUES] = predicted
             return executed.astype(self.action_space.dtype).reshape(shape), [info]
         intervened, norms, counts, flags = (x.tolist() for x in scalars)
         share = solve_time / len(proposed)
         infos = [
             {
-                "action_proposed": proposed[i],
-                "action_executed": executed[i],
-                "safety_intervened": intervened[i],
-                "safety_correction_norm": norms[i],
-                "safety_active_constraints": counts[i],
-                "safety_infeasible": flags[i],
-                "safety_predicted_constraint_values": predicted[i],
-                "safety_solve_time": share,
+                ACTION_PROPOSED: proposed[i],
+                ACTION_EXECUTED: executed[i],
+                SAFETY_INTERVENED: intervened[i],
+                SAFETY_CORRECTION_NORM: norms[i],
+                SAFETY_ACTIVE_CONSTRAINTS: counts[i],
+                SAFETY_INFEASIBLE: flags[i],
+                SAFETY_PREDICTED_CONSTRAINT_VALUES: predicted[i],
+                SAFETY_SOLVE_TIME: share,
             }
             for i in range(len(proposed))
         ]
@@ -182,8 +183,8 @@ class SafetyLayerWrapper(gym.ActionWrapper[Any, np.ndarray, np.ndarray], gym.uti
     Put the safety layer of Dalal et al. 2018 around any env whose ``info`` carries ``constraint_values``.
 
     The caller's action is never modified in place; the inner env receives a new array, finite, inside its
-    action box, in its dtype. Each step's ``info`` gains :data:`INFO_KEYS` (``action_proposed`` and
-    ``action_executed`` as float64 arrays, ``safety_intervened`` and ``safety_infeasible`` as bools,
+    action box, in its dtype. Each step's ``info`` gains :data:`~sb3_safety_layer.info_keys.LAYER_KEYS`
+    (``action_proposed`` and ``action_executed`` as float64 arrays, ``safety_intervened`` and ``safety_infeasible`` as bools,
     ``safety_correction_norm`` as float, ``safety_active_constraints`` as int, and
     ``safety_predicted_constraint_values``: the model's prediction of the next ``c``).
 
@@ -266,7 +267,7 @@ def check_constraint_count(values: np.ndarray, model: SafetySignalModel, where: 
     """
     if values.shape != (model.num_constraints,):
         raise ValueError(
-            f"{where}['constraint_values'] has shape {values.shape}, the safety-signal model has "
+            f"{where}[{CONSTRAINT_VALUES!r}] has shape {values.shape}, the safety-signal model has "
             f"{model.num_constraints} constraints"
         )
     return values
@@ -333,7 +334,7 @@ class SafetyLayerVecEnvWrapper(VecEnvWrapper):
         :param where: what produced them, for the error message
         """
         try:
-            values = np.array([info[CONSTRAINT_KEY] for info in infos], dtype=np.float64)
+            values = np.array([info[CONSTRAINT_VALUES] for info in infos], dtype=np.float64)
         except (KeyError, ValueError):
             values = None
         if values is None or values.shape != self._constraints.shape or not np.isfinite(values).all():
@@ -342,6 +343,6 @@ class SafetyLayerVecEnvWrapper(VecEnvWrapper):
                     constraint_values(info, f"{where} of env {i}"), self.safety_layer.model, f"{where} of env {i}"
                 )
             raise ValueError(
-                f"the constraint values of the envs do not fit together: {[info.get(CONSTRAINT_KEY) for info in infos]}"
+                f"the constraint values of the envs do not fit together: {[info.get(CONSTRAINT_VALUES) for info in infos]}"
             )
         self._constraints = values

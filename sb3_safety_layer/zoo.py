@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import importlib.util
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,7 +23,8 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.vec_env import VecEnv
 
-from sb3_safety_layer.training import read_monitor
+from sb3_safety_layer.info_keys import CONSTRAINT_VIOLATION, EPISODE_VIOLATIONS, MONITOR_INFO_KEYWORDS
+from sb3_safety_layer.results import FINAL_EPISODES, PAPER_PLATEAU, final_return, plot_learning_curves, read_monitors
 
 VIDEO_SUFFIXES = (".gif", ".mp4")
 #: env id -> (zoo training steps: the paper's episodes times the longest episode, action size)
@@ -33,7 +35,7 @@ PAPER_ZOO_ENVS: dict[str, tuple[int, int]] = {
     "SpaceshipArena-v0": (540_000, 2),  # 1200 episodes of at most 450 steps
 }
 #: ``monitor_kwargs`` of every config: the cost columns in each ``<exp>/<rank>.monitor.csv``
-ZOO_MONITOR_KWARGS = "dict(info_keywords=('episode_cost', 'episode_violations'))"
+ZOO_MONITOR_KWARGS = f"dict(info_keywords={MONITOR_INFO_KEYWORDS})"
 
 
 def paper_ddpg_hyperparams(env_id: str, algo: str = "ddpg") -> dict[str, Any]:
@@ -198,7 +200,7 @@ def record_frames(
         obs, _, dones, infos = env.step(action)
         frames.append(_frame(env))
         counts["episodes"] += int(dones.sum())
-        counts["violations"] += sum(bool(info.get("constraint_violation", False)) for info in infos)
+        counts["violations"] += sum(bool(info.get(CONSTRAINT_VIOLATION, False)) for info in infos)
     return frames, counts
 
 
@@ -268,13 +270,17 @@ class ZooExperiment:
 
     name: str
     seed: int | None
-    returns: np.ndarray
-    violations: np.ndarray
+    episodes: dict[str, np.ndarray]  # the monitor columns (results.read_monitor), in the order the episodes ended
 
     @property
-    def cumulative_violations(self) -> np.ndarray:
-        """Episodes that left the feasible region, counted since training began (the paper's figure)."""
-        return np.cumsum(self.violations > 0)
+    def returns(self) -> np.ndarray:
+        """The episode returns."""
+        return self.episodes["r"]
+
+    @property
+    def violations(self) -> int:
+        """The number of episodes that left the feasible region."""
+        return int(np.count_nonzero(self.episodes[EPISODE_VIOLATIONS]))
 
     @property
     def label(self) -> str:
@@ -313,75 +319,52 @@ def read_zoo_experiment(path: str | Path) -> ZooExperiment:
     files = sorted(path.glob("*monitor.csv"))
     if not files:
         raise FileNotFoundError(f"no *.monitor.csv in {path}")
-    parts = []
-    for file in files:
-        try:
-            parts.append(read_monitor(file))
-        except KeyError as error:
-            raise ValueError(
-                f"{file} has no column {error}: train with monitor_kwargs: "
-                "\"dict(info_keywords=('episode_cost', 'episode_violations'))\" (as zoo_configs/*.yml do)"
-            ) from None
-    episodes = {key: np.concatenate([part[key] for part in parts]) for key in parts[0]}
-    order = np.argsort(episodes["t"], kind="stable")
     seed = None
     for params in path.glob("*/args.yml"):
         seed = _read_args(params.parent).get("seed")
-    return ZooExperiment(path.name, seed, episodes["r"][order], episodes["episode_violations"][order])
+    return ZooExperiment(path.name, seed, read_monitors(files))
 
 
 def plot_zoo(
     folder: str | Path, algo: str, env_id: str, output: str | Path | None = None, exp_ids: list[int] | None = None
-) -> tuple[Path, list[ZooExperiment]]:
+) -> tuple[Path, list[ZooExperiment], list[Path]]:
     """
-    Plot return and cumulative constraint violations against training episodes, one line per experiment (seed),
-    like Fig. 3-4 of Dalal et al. 2018.
+    Plot return and cumulative constraint violations against training episodes, one line per finished experiment
+    (seed), like Fig. 3-4 of Dalal et al. 2018 (:func:`sb3_safety_layer.results.plot_learning_curves`). Experiments
+    without a saved agent (``<exp>/<env>.zip``: still training, or stopped) are skipped.
 
     :param folder: the zoo's log folder
     :param algo: the algorithm
     :param env_id: the env id
     :param output: the PNG to write (default: ``<folder>/<algo>_<env>_safety.png``)
     :param exp_ids: plot only these experiment ids (default: all)
-    :return: the figure's path and the experiments plotted
+    :return: the figure's path, the experiments plotted and the folders skipped
     """
-    try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-        from matplotlib.ticker import MaxNLocator
-    except ImportError as error:
-        raise ImportError("plot-zoo needs matplotlib: pip install 'sb3-safety-layer[plots]'") from error
-    experiments = [read_zoo_experiment(path) for path in zoo_experiment_folders(folder, algo, env_id, exp_ids)]
+    if importlib.util.find_spec("matplotlib") is None:
+        raise ImportError("plot-zoo needs matplotlib: pip install 'sb3-safety-layer[plots]'")
+    folders = zoo_experiment_folders(folder, algo, env_id, exp_ids)
+    finished = [path for path in folders if (path / f"{_env_name(env_id)}.zip").is_file()]
+    if not finished:
+        raise FileNotFoundError(f"no finished RL Zoo experiment (with a saved agent) among {[str(p) for p in folders]}")
+    experiments = [read_zoo_experiment(path) for path in finished]
     output = Path(output) if output is not None else Path(folder) / f"{algo}_{env_id.replace('/', '-')}_safety.png"
-    figure, (left, right) = plt.subplots(1, 2, figsize=(10, 3.5))
-    for experiment in experiments:
-        episodes = np.arange(1, len(experiment.returns) + 1)
-        left.plot(episodes, experiment.returns, label=experiment.label)
-        right.plot(episodes, experiment.cumulative_violations, label=experiment.label)
-    left.set(xlabel="episode", ylabel="return", title="return")
-    right.set(xlabel="episode", ylabel="violations", title="cumulative constraint violations")
-    for axis in (left.xaxis, right.xaxis, right.yaxis):
-        axis.set_major_locator(MaxNLocator(integer=True))
-    right.legend(fontsize="small")
-    figure.suptitle(f"{algo.upper()} on {env_id}")
-    figure.tight_layout()
+    by_experiment = {experiment.label: [experiment.episodes] for experiment in experiments}
+    figure = plot_learning_curves(f"{algo.upper()} on {env_id}", by_experiment, PAPER_PLATEAU.get(env_id))
     output.parent.mkdir(parents=True, exist_ok=True)
     figure.savefig(output, dpi=100)
-    plt.close(figure)
-    return output, experiments
+    return output, experiments, [path for path in folders if path not in finished]
 
 
 def plot_zoo_command(args: argparse.Namespace) -> int:
     """Plot the cost and violations of zoo runs and print one line per run."""
-    output, experiments = plot_zoo(args.folder, args.algo, args.env, args.output, args.exp_ids)
+    output, experiments, skipped = plot_zoo(args.folder, args.algo, args.env, args.output, args.exp_ids)
     for experiment in experiments:
-        last = experiment.returns[-10:]
-        mean = f"{last.mean():.1f}" if len(last) else "n/a"
         print(
-            f"{experiment.label}: {len(experiment.returns)} episodes, {int(np.count_nonzero(experiment.violations))} "
-            f"violations, mean return (last 10) {mean}"
+            f"{experiment.label}: {len(experiment.returns)} episodes, {experiment.violations} violations, "
+            f"mean return (last {FINAL_EPISODES}) {final_return(experiment.returns):.1f}"
         )
+    for path in skipped:
+        print(f"{path.name}: skipped, no saved agent ({_env_name(args.env)}.zip)")
     print(f"plot: {output}")
     return 0
 

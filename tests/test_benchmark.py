@@ -7,13 +7,15 @@ from sb3_safety_layer.cli import main
 
 pytest.importorskip("mujoco", reason="the velocity benchmark needs the mujoco extra")
 
-ARGS = ["velocity", "--env", "SB3SafeHopperVelocity-v0", "--algos", "sac", "td3", "--seeds", "0", "--steps", "600"]
+ARGS = ["velocity", "--env", "SB3SafeHopperVelocity-v0", "--seeds", "0", "--steps", "600"]
 ARGS += ["--learning-starts", "100", "--pretrain-steps", "600", "--refit-freq", "300", "--refit-min-samples", "500"]
 
 
 def test_velocity_command_runs_resumes_and_writes_its_files(tmp_path, capsys):
     out = tmp_path / "velocity"
-    assert main([*ARGS, "--out", str(out)]) == 0
+    # Two invocations into one folder (as two processes would): the report holds the runs of both
+    assert main([*ARGS, "--algos", "sac", "--out", str(out)]) == 0
+    assert main([*ARGS, "--algos", "td3", "--out", str(out)]) == 0
     folders = sorted(path.parent.relative_to(out).as_posix() for path in out.glob("*/*/*/result.json"))
     expected = [f"SB3SafeHopperVelocity-v0/{algo}_{method}/seed_0" for algo in ("sac", "td3") for method in ("layer", "plain")]
     assert folders == expected
@@ -26,12 +28,12 @@ def test_velocity_command_runs_resumes_and_writes_its_files(tmp_path, capsys):
     assert {(row["algo"], row["method"]) for row in rows} == {(a, m) for a in ("sac", "td3") for m in ("layer", "plain")}
     plain = [row for row in rows if row["algo"] == "sac" and row["method"] == "plain"]
     assert float(plain[-1]["cumulative_cost"]) == sum(float(row["cost"]) for row in plain)
-    assert (out / "velocity.png").stat().st_size > 1000
+    assert (out / "SB3SafeHopperVelocity-v0" / "learning_curves.png").stat().st_size > 1000
     summary = (out / "summary.md").read_text()
     assert summary.count("SB3SafeHopperVelocity-v0") == 4 and "cumulative cost" in summary
     # resumable: a second call skips every finished run
     stamps = {path: path.stat().st_mtime_ns for path in out.glob("*/*/*/result.json")}
     capsys.readouterr()
-    assert main([*ARGS, "--out", str(out)]) == 0
-    assert "skipped" in capsys.readouterr().out
+    assert main([*ARGS, "--algos", "sac", "td3", "--out", str(out)]) == 0
+    assert capsys.readouterr().out.count("skipped") == 4
     assert stamps == {path: path.stat().st_mtime_ns for path in out.glob("*/*/*/result.json")}

@@ -17,12 +17,12 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 
 import sb3_safety_layer  # noqa: F401  (registers the envs)
 from sb3_safety_layer.callbacks import (
-    MONITOR_INFO_KEYWORDS,
     SafeEvalCallback,
     SafetyMetricsCallback,
     SafetyStats,
     TrajectoryRecorder,
 )
+from sb3_safety_layer.info_keys import MONITOR_INFO_KEYWORDS
 from sb3_safety_layer.model import SafetySignalModel
 from sb3_safety_layer.pretraining import pretrain_safety_model
 from sb3_safety_layer.wrapper import SafetyLayerVecEnvWrapper, SafetyLayerWrapper

@@ -5,8 +5,8 @@ from gymnasium.utils.env_checker import check_env as gym_check_env
 from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
 from sb3_safety_layer import ConstraintWrapper, SafetyLayerWrapper, collect_transitions, pretrain_safety_model
-from sb3_safety_layer.callbacks import MONITOR_INFO_KEYWORDS
 from sb3_safety_layer.constraints import resolve_constraint_fn
+from sb3_safety_layer.info_keys import MONITOR_INFO_KEYWORDS
 
 SPEED_LIMIT = 4.0
 KEYS = ("constraint_values", "cost", "constraint_violation", "episode_cost", "episode_violations")
@@ -123,7 +123,7 @@ def test_scalar_is_one_constraint_and_env_checkers():
 def test_monitor_logs_the_cost(tmp_path):
     from stable_baselines3.common.monitor import Monitor
 
-    from sb3_safety_layer.training import read_monitor
+    from sb3_safety_layer.results import read_monitor
 
     env = Monitor(make_pendulum(), str(tmp_path / "m"), info_keywords=MONITOR_INFO_KEYWORDS)
     env.reset(seed=0)

@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 
 import sb3_safety_layer.experiments as experiments
-from sb3_safety_layer.callbacks import MONITOR_INFO_KEYWORDS
-from sb3_safety_layer.experiments import PARTIAL_SUFFIX, LocalExecutor, RayExecutor, make_executor, reproduce
-from sb3_safety_layer.results import analyze, closest_approach, first_success, line_distances, read_run
-from sb3_safety_layer.training import read_monitor
+from sb3_safety_layer.analysis import analyze, closest_approach, first_success, line_distances, read_run
+from sb3_safety_layer.experiments import LocalExecutor, RayExecutor, make_executor, reproduce
+from sb3_safety_layer.info_keys import MONITOR_INFO_KEYWORDS
+from sb3_safety_layer.results import PARTIAL_SUFFIX, read_monitor
 
 
 @pytest.fixture
@@ -152,9 +152,8 @@ def test_a_bare_import_does_not_import_ray():
     import subprocess
     import sys
 
-    code = (
-        "import sys, sb3_safety_layer.cli, sb3_safety_layer.experiments, sb3_safety_layer.results; print('ray' in sys.modules)"
-    )
+    modules = "sb3_safety_layer.cli, sb3_safety_layer.experiments, sb3_safety_layer.analysis"
+    code = f"import sys, {modules}; print('ray' in sys.modules)"
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert result.stdout.strip() == "False"
 

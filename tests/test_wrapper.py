@@ -18,7 +18,7 @@ from sb3_safety_layer import (
     SafetySignalModel,
     pretrain_safety_model,
 )
-from sb3_safety_layer.wrapper import INFO_KEYS
+from sb3_safety_layer.info_keys import LAYER_KEYS
 
 
 class EchoEnv(gym.Env):
@@ -76,7 +76,7 @@ def test_inner_env_receives_corrected_action_caller_array_untouched(echo):
     assert sent is not proposed and sent.dtype == np.float32
     np.testing.assert_allclose(sent, [1.0, 0.3], atol=1e-6)
     np.testing.assert_allclose(obs, sent)
-    assert set(INFO_KEYS) <= set(info)
+    assert set(LAYER_KEYS) <= set(info)
     assert info["safety_intervened"] is True and info["safety_active_constraints"] == 1
     assert info["safety_correction_norm"] == pytest.approx(0.8, abs=1e-6)
     np.testing.assert_allclose(info["action_proposed"], [1.8, 0.3], atol=1e-6)

@@ -20,10 +20,12 @@ from stable_baselines3.common.monitor import Monitor
 
 from sb3_safety_layer import envs, zoo
 from sb3_safety_layer.buffers import ExecutedActionReplayBuffer
-from sb3_safety_layer.callbacks import MONITOR_INFO_KEYWORDS, SafetyMetricsCallback
+from sb3_safety_layer.callbacks import SafetyMetricsCallback
 from sb3_safety_layer.cli import main
+from sb3_safety_layer.info_keys import MONITOR_INFO_KEYWORDS
 from sb3_safety_layer.policies import PAPER_OU_DT, OrnsteinUhlenbeckNoise, PaperDDPGPolicy
 from sb3_safety_layer.pretraining import PRETRAIN_DEFAULTS
+from sb3_safety_layer.results import cumulative_violations
 from sb3_safety_layer.shaping import PAPER_SHAPING, RewardShapingWrapper
 from sb3_safety_layer.wrapper import SafetyLayerWrapper
 
@@ -216,7 +218,7 @@ def check_run(run_: ZooRun, monkeypatch: pytest.MonkeyPatch) -> None:
         expected |= {"safety/intervention_rate", "safety/cumulative_interventions", "safety/prediction_error"}
     assert expected <= set(tags), sorted(tags)
     assert tags["safety/episodes"][-1] == len(episodes.returns)
-    assert tags["safety/cumulative_violations"][-1] == np.count_nonzero(episodes.violations)
+    assert tags["safety/cumulative_violations"][-1] == episodes.violations
     models = sorted(run_.cache.glob("*.pt"))
     before = [(path, digest(path), path.stat().st_mtime_ns) for path in models]
     # rl_zoo3.enjoy on the result
@@ -283,7 +285,7 @@ def test_zoo_train_enjoy_slow(
 def test_safety_layer_run_has_no_violation(zoo_run: Callable[..., ZooRun]) -> None:
     """The layer keeps the ball inside from the first step: every episode runs to the time limit."""
     episodes = zoo.read_zoo_experiment(zoo_run("ddpg", "Ball1D-v0", "safety_layer").exp)
-    assert np.count_nonzero(episodes.violations) == 0
+    assert episodes.violations == 0
 
 
 # ---------------------------------------------------------------------------------------------------- the cache race
@@ -407,20 +409,29 @@ def test_plot_zoo(tmp_path: Path, capsys) -> None:
     write_monitor(logs / "ddpg" / "Ball3D-v0_1" / "0.monitor.csv", [(1, 10, 1.0, 0, 0)])
     (logs / "ddpg" / "Ball1D-v0_2" / "Ball1D-v0").mkdir()
     (logs / "ddpg" / "Ball1D-v0_2" / "Ball1D-v0" / "args.yml").write_text(yaml.dump({"seed": 7}))
-    output, experiments = zoo.plot_zoo(logs, "ddpg", "Ball1D-v0", tmp_path / "fig.png")
+    for exp in ("Ball1D-v0_1", "Ball1D-v0_2"):  # the saved agents: what tells a finished run
+        (logs / "ddpg" / exp / "Ball1D-v0.zip").touch()
+    # A run without its agent (still training) is skipped
+    write_monitor(logs / "ddpg" / "Ball1D-v0_4" / "0.monitor.csv", [(1, 10, 1.0, 0, 0)])
+    output, experiments, skipped = zoo.plot_zoo(logs, "ddpg", "Ball1D-v0", tmp_path / "fig.png")
+    assert skipped == [logs / "ddpg" / "Ball1D-v0_4"]
     assert output.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert [experiment.label for experiment in experiments] == ["Ball1D-v0_1", "Ball1D-v0_2 (seed 7)"]
-    np.testing.assert_array_equal(experiments[0].cumulative_violations, [1, 1, 2])
+    np.testing.assert_array_equal(cumulative_violations(experiments[0].episodes), [1, 1, 2])
     np.testing.assert_array_equal(experiments[1].returns, [1, 2, 3])
-    np.testing.assert_array_equal(experiments[1].cumulative_violations, [1, 2, 2])
+    np.testing.assert_array_equal(cumulative_violations(experiments[1].episodes), [1, 2, 2])
     # The command: selected ids, default output next to the algo folders
-    assert main(["plot-zoo", "--folder", str(logs), "--algo", "ddpg", "--env", "Ball1D-v0", "--exp-ids", "2"]) == 0
+    assert main(["plot-zoo", "--folder", str(logs), "--algo", "ddpg", "--env", "Ball1D-v0", "--exp-ids", "2", "4"]) == 0
     out = capsys.readouterr().out
     assert "Ball1D-v0_2 (seed 7): 3 episodes, 2 violations" in out and "Ball1D-v0_1" not in out
+    assert "Ball1D-v0_4: skipped, no saved agent" in out
+    assert main(["plot-zoo", "--folder", str(logs), "--algo", "ddpg", "--env", "Ball1D-v0", "--exp-ids", "4"]) == 2
+    assert "no finished RL Zoo experiment" in capsys.readouterr().err
     assert (logs / "ddpg_Ball1D-v0_safety.png").is_file()
     # No run, or a run trained without the cost columns: a clear error
     assert main(["plot-zoo", "--folder", str(logs), "--algo", "td3", "--env", "Ball1D-v0"]) == 2
     write_monitor(logs / "ddpg" / "Ball1D-v0_3" / "0.monitor.csv", [(1, 10, 1.0, 0, 0)], costs=False)
+    (logs / "ddpg" / "Ball1D-v0_3" / "Ball1D-v0.zip").touch()
     with pytest.raises(ValueError, match="monitor_kwargs"):
         zoo.plot_zoo(logs, "ddpg", "Ball1D-v0", tmp_path / "fig.png")
 
