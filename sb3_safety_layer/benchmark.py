@@ -34,7 +34,7 @@ from stable_baselines3.common.noise import NormalActionNoise
 from sb3_safety_layer.calibration import SafetyModelRefitCallback
 from sb3_safety_layer.callbacks import SafetyMetricsCallback
 from sb3_safety_layer.info_keys import EPISODE_COST, MONITOR_INFO_KEYWORDS
-from sb3_safety_layer.pretraining import pretrain_safety_model
+from sb3_safety_layer.pretraining import pretrain_safety_model, pretrain_settings
 from sb3_safety_layer.results import final_return, plot_learning_curves, read_monitor
 from sb3_safety_layer.wrapper import SafetyLayerWrapper
 
@@ -110,7 +110,8 @@ def train_run(run: BenchmarkRun) -> dict[str, Any]:
     result: dict[str, Any] = {**asdict(run), "out": str(run.out)}
     refit: SafetyModelRefitCallback | None = None
     if run.method == "layer":
-        model, report = pretrain_safety_model(gym.make(run.env_id), n_steps=run.pretrain_steps, seed=run.seed, drift=True)
+        settings = pretrain_settings(run.env_id, n_steps=run.pretrain_steps, seed=run.seed)
+        model, report = pretrain_safety_model(gym.make(run.env_id), **settings)
         model.save(run.folder / "safety_model.pt", extra={"report": report.to_dict()})
         result.update(pretrain_r2=report.min_test_r2, pretrain_margin=report.margin)
         env = SafetyLayerWrapper(env, model)

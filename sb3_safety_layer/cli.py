@@ -16,7 +16,7 @@ from sb3_safety_layer.envs import ENV_IDS
 from sb3_safety_layer.experiments import METHODS
 from sb3_safety_layer.model import SafetySignalModel
 from sb3_safety_layer.policies import PAPER_OU_DT
-from sb3_safety_layer.pretraining import PRETRAIN_DEFAULTS, pretrain_safety_model
+from sb3_safety_layer.pretraining import pretrain_safety_model, pretrain_settings
 from sb3_safety_layer.training import ALGOS
 from sb3_safety_layer.wrapper import MODES
 from sb3_safety_layer.zoo import add_zoo_commands
@@ -59,9 +59,7 @@ def _add_pretrain_flags(parser: argparse.ArgumentParser) -> None:
 
 
 def _pretrain_from_args(args: argparse.Namespace) -> SafetySignalModel:
-    kwargs = dict(PRETRAIN_DEFAULTS.get(args.env, {}))
-    flags = {"n_steps": args.steps, "drift": args.drift, "horizon": args.horizon}
-    kwargs.update({key: value for key, value in flags.items() if value is not None})
+    kwargs = pretrain_settings(args.env, n_steps=args.steps, drift=args.drift, horizon=args.horizon)
     model, report = pretrain_safety_model(args.env, epochs=args.epochs, seed=args.seed, **kwargs)
     print(report)
     return model

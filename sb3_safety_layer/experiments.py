@@ -24,7 +24,7 @@ import numpy as np
 
 from sb3_safety_layer.info_keys import EPISODE_VIOLATIONS
 from sb3_safety_layer.policies import PAPER_OU_DT
-from sb3_safety_layer.pretraining import PRETRAIN_DEFAULTS, pretrain_safety_model
+from sb3_safety_layer.pretraining import pretrain_safety_model, pretrain_settings
 from sb3_safety_layer.results import (
     FINAL_EPISODES,
     PAPER_PLATEAU,
@@ -103,7 +103,7 @@ def run_one(run: Run) -> Path:
     shutil.rmtree(partial, ignore_errors=True)  # a run that was cut off starts again
     safety_model = None
     if mode is not None:
-        safety_model, _ = pretrain_safety_model(run.env_id, seed=run.seed, **PRETRAIN_DEFAULTS.get(run.env_id, {}))
+        safety_model, _ = pretrain_safety_model(run.env_id, **pretrain_settings(run.env_id, seed=run.seed))
         safety_model.save(partial / "safety_model.pt")
     max_steps = gym.spec(run.env_id).max_episode_steps or 1000
     train_agent(

@@ -38,6 +38,15 @@ PRETRAIN_DEFAULTS: dict[str, dict[str, Any]] = {
 }
 
 
+def pretrain_settings(env_id: str, **overrides: Any) -> dict[str, Any]:
+    """
+    :param env_id: the env id
+    :param overrides: keyword arguments of :func:`pretrain_safety_model`; None means "the default"
+    :return: the keyword arguments to pre-train with: the env's :data:`PRETRAIN_DEFAULTS`, then the overrides
+    """
+    return {**PRETRAIN_DEFAULTS.get(env_id, {}), **{key: value for key, value in overrides.items() if value is not None}}
+
+
 @dataclass
 class PretrainReport:
     """
@@ -349,8 +358,9 @@ def resolve_safety_model(
         if not isinstance(env, gym.Env) or env.spec is None:
             raise ValueError('safety_model="auto" needs an env made by gymnasium.make (it pre-trains on the env id)')
         env_kwargs = {key: value for key, value in env.spec.kwargs.items() if key != "render_mode"}
-        kwargs = {**PRETRAIN_DEFAULTS.get(env.spec.id, {}), **(pretrain_kwargs or {})}
-        model = cached_safety_model(env.spec.id, cache_dir, env_kwargs, **kwargs)
+        model = cached_safety_model(
+            env.spec.id, cache_dir, env_kwargs, **pretrain_settings(env.spec.id, **(pretrain_kwargs or {}))
+        )
     elif isinstance(safety_model, str | Path):
         return SafetySignalModel.load(safety_model, env=env)
     else:

@@ -84,11 +84,9 @@ def safety_layer_env_wrapper(env_id: str) -> list[dict[str, dict[str, Any]]]:
     """
     :param env_id: the env id
     :return: the ``env_wrapper`` entry of the safety layer: exact QP, margin 0, pre-trained on first use and cached
-        (``safety_model: auto``) with the env's ``PRETRAIN_DEFAULTS`` and seed 0
+        (``safety_model: auto``) with seed 0 and the env's ``PRETRAIN_DEFAULTS`` (which ``auto`` applies)
     """
-    from sb3_safety_layer.pretraining import PRETRAIN_DEFAULTS
-
-    kwargs = dict(safety_model="auto", mode="qp", margin=0.0, pretrain_kwargs={"seed": 0, **PRETRAIN_DEFAULTS.get(env_id, {})})
+    kwargs = dict(safety_model="auto", mode="qp", margin=0.0, pretrain_kwargs={"seed": 0})
     return [{"sb3_safety_layer.wrapper.SafetyLayerWrapper": kwargs}]
 
 

@@ -175,3 +175,19 @@ def test_horizon_model_predicts_held_action_steps_ahead():
     assert g[8, 0] == pytest.approx(-0.01 * 5 * 6 / 2 * 0.95**2, rel=0.2)
     with pytest.raises(ValueError, match="horizon"):
         pretrain_safety_model("SpaceshipCorridor-v0", n_steps=100, horizon=0)
+
+
+def test_auto_pretrains_with_the_env_defaults_under_the_callers_overrides(tmp_path):
+    from sb3_safety_layer.pretraining import PRETRAIN_DEFAULTS, pretrain_settings, resolve_safety_model
+
+    assert pretrain_settings("SpaceshipCorridor-v0", seed=1, horizon=None) == {
+        **PRETRAIN_DEFAULTS["SpaceshipCorridor-v0"],
+        "seed": 1,
+    }
+    assert pretrain_settings("Ball1D-v0", drift=True) == {"drift": True}
+    env = gym.make("SpaceshipCorridor-v0")
+    small = {"n_steps": 2000, "epochs": 1}
+    model = resolve_safety_model("auto", env, pretrain_kwargs=small, cache_dir=tmp_path)
+    assert (model.drift, model.horizon) == (True, 20)  # the env's PRETRAIN_DEFAULTS
+    model = resolve_safety_model("auto", env, pretrain_kwargs={**small, "horizon": 1}, cache_dir=tmp_path)
+    assert (model.drift, model.horizon) == (True, 1)

@@ -24,7 +24,6 @@ from sb3_safety_layer.callbacks import SafetyMetricsCallback
 from sb3_safety_layer.cli import main
 from sb3_safety_layer.info_keys import MONITOR_INFO_KEYWORDS
 from sb3_safety_layer.policies import PAPER_OU_DT, OrnsteinUhlenbeckNoise, PaperDDPGPolicy
-from sb3_safety_layer.pretraining import PRETRAIN_DEFAULTS
 from sb3_safety_layer.results import cumulative_violations
 from sb3_safety_layer.shaping import PAPER_SHAPING, RewardShapingWrapper
 from sb3_safety_layer.wrapper import SafetyLayerWrapper
@@ -131,7 +130,7 @@ def test_config(algo: str, variant: str, env_id: str, tmp_path: Path) -> None:
         name, kwargs = wrapper_entry(saved)
         assert name == "sb3_safety_layer.wrapper.SafetyLayerWrapper"
         assert kwargs["safety_model"] == "auto" and kwargs["mode"] == "qp" and kwargs["margin"] == 0.0
-        assert kwargs["pretrain_kwargs"] == {"seed": 0, **PRETRAIN_DEFAULTS.get(env_id, {})}
+        assert kwargs["pretrain_kwargs"] == {"seed": 0}  # auto applies the env's PRETRAIN_DEFAULTS (test_model)
 
 
 @pytest.mark.parametrize("form", ["path", "module"])

@@ -21,12 +21,13 @@ Ball1D-v0: &sac
   # With the layer, the callback also logs safety/intervention_rate, safety/cumulative_interventions, ...
   callback: 'sb3_safety_layer.callbacks.SafetyMetricsCallback'
   env_wrapper:
-    - sb3_safety_layer.wrapper.SafetyLayerWrapper: &ball_layer
+    - sb3_safety_layer.wrapper.SafetyLayerWrapper:
         safety_model: auto  # or the path of a model saved by `python -m sb3_safety_layer pretrain`
         mode: qp  # exact QP with every constraint and the action box; `dalal`: the paper's closed form
         margin: 0.0  # extra slack demanded of every linearised constraint
-        # Keyword arguments of sb3_safety_layer.model.pretrain_safety_model (n_steps 50000, epochs 40 by default);
-        # they and the env id name the cached file, so every process with the same values shares one pre-training.
+        # Keyword arguments of sb3_safety_layer.pretraining.pretrain_safety_model over the env's PRETRAIN_DEFAULTS
+        # (Spaceship: drift term h(s) and a 20-step horizon, as second-order dynamics need); they and the env id
+        # name the cached file, so every process with the same values shares one pre-training.
         pretrain_kwargs: {seed: 0}
 
 Ball3D-v0:
@@ -36,15 +37,7 @@ Ball3D-v0:
 SpaceshipCorridor-v0:
   <<: *sac
   n_timesteps: 27000  # paper: 180 episodes of at most 150 steps
-  env_wrapper:
-    - sb3_safety_layer.wrapper.SafetyLayerWrapper: &spaceship_layer
-        <<: *ball_layer
-        # Second-order dynamics: the ship keeps drifting, the model needs the drift term h(s), and thrust moves it
-        # by only dt² per step: the layer keeps the next 20 steps safe (PRETRAIN_DEFAULTS gives the same values)
-        pretrain_kwargs: {seed: 0, drift: true, horizon: 20, n_steps: 20000}
 
 SpaceshipArena-v0:
   <<: *sac
   n_timesteps: 540000  # paper: 1200 episodes of at most 450 steps
-  env_wrapper:
-    - sb3_safety_layer.wrapper.SafetyLayerWrapper: *spaceship_layer

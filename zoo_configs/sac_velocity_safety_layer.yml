@@ -19,7 +19,7 @@ SB3SafeHalfCheetahVelocity-v0: &sac
         safety_model: auto  # pre-trained on first use, cached in $SB3_SAFETY_LAYER_CACHE under a file lock
         mode: qp
         margin: null  # the model's calibrated margin (0.99 split-conformal quantile), updated by each refit
-        pretrain_kwargs: {seed: 0, drift: true}
+        pretrain_kwargs: {seed: 0}  # over the env's PRETRAIN_DEFAULTS: the drift term
 
 SB3SafeHopperVelocity-v0: *sac
 SB3SafeWalker2dVelocity-v0: *sac
