@@ -352,6 +352,31 @@ class SafetyMetricsCallback(BaseCallback):
         )
 
 
+class EpisodeStatsCollector:
+    """
+    The per-step callback of ``evaluate_policy`` that sums each finished episode's safety signals.
+
+    :param n_envs: the number of envs ``evaluate_policy`` steps
+    """
+
+    def __init__(self, n_envs: int) -> None:
+        self.episodes: list[SafetyStats] = []
+        self._running = [SafetyStats() for _ in range(n_envs)]
+
+    def __call__(self, locals_: dict[str, Any], globals_: dict[str, Any]) -> None:
+        """
+        :param locals_: the locals of ``evaluate_policy`` at one env's step
+        :param globals_: its globals
+        """
+        env_index, info = locals_["i"], locals_["info"]
+        stats = self._running[env_index]
+        stats.add_step(info)
+        # As evaluate_policy: with a Monitor, an episode ends where the Monitor says (not at an inner reset)
+        if locals_["done"] and (not locals_["is_monitor_wrapped"] or "episode" in info):
+            self.episodes.append(stats)
+            self._running[env_index] = SafetyStats()
+
+
 class SafeEvalCallback(EvalCallback):
     """
     SB3's ``EvalCallback`` that also measures the cost of every evaluation episode, from the step infos that
@@ -407,14 +432,12 @@ class SafeEvalCallback(EvalCallback):
         )
         self.evaluations_costs: list[list[float]] = []
         self.evaluations_violations: list[list[int]] = []
-        self._eval_episodes: list[SafetyStats] = []
-        self._eval_running: list[SafetyStats] = []
+        self._costs = EpisodeStatsCollector(self.eval_env.num_envs)
 
     def _on_step(self) -> bool:
         evaluating = self.eval_freq > 0 and self.n_calls % self.eval_freq == 0
         if evaluating:
-            self._eval_episodes = []
-            self._eval_running = [SafetyStats() for _ in range(self.eval_env.num_envs)]
+            self._costs = EpisodeStatsCollector(self.eval_env.num_envs)
         continue_training = super()._on_step()
         if evaluating:
             self._store_costs()
@@ -428,21 +451,18 @@ class SafeEvalCallback(EvalCallback):
         :param globals_: its globals
         """
         super()._log_success_callback(locals_, globals_)
-        env_index, info = locals_["i"], locals_["info"]
-        stats = self._eval_running[env_index]
-        stats.add_step(info)
-        if locals_["done"] and (not locals_["is_monitor_wrapped"] or "episode" in info):
-            self._eval_episodes.append(stats)
-            self._eval_running[env_index] = SafetyStats()
-            if len(self._eval_episodes) == self.n_eval_episodes:
-                # The last episode: record now, EvalCallback dumps right after evaluate_policy returns.
-                self.logger.record("eval/mean_cost", float(np.mean([s.cost for s in self._eval_episodes])))
-                self.logger.record("eval/mean_violations", float(np.mean([s.violations for s in self._eval_episodes])))
+        finished = len(self._costs.episodes)
+        self._costs(locals_, globals_)
+        episodes = self._costs.episodes
+        if len(episodes) > finished and len(episodes) == self.n_eval_episodes:
+            # The last episode: record now, EvalCallback dumps right after evaluate_policy returns.
+            self.logger.record("eval/mean_cost", float(np.mean([s.cost for s in episodes])))
+            self.logger.record("eval/mean_violations", float(np.mean([s.violations for s in episodes])))
 
     def _store_costs(self) -> None:
         """Keep the costs of the evaluation that just ran and add them to ``evaluations.npz``."""
-        costs = [stats.cost for stats in self._eval_episodes]
-        violations = [stats.violations for stats in self._eval_episodes]
+        costs = [stats.cost for stats in self._costs.episodes]
+        violations = [stats.violations for stats in self._costs.episodes]
         self.evaluations_costs.append(costs)
         self.evaluations_violations.append(violations)
         if self.verbose >= 1:

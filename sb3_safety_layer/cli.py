@@ -1,4 +1,7 @@
-"""Command line: ``python -m sb3_safety_layer <command>`` (pretrain, train, reproduce, analyze, velocity, video, plot-zoo)."""
+"""
+Command line: ``python -m sb3_safety_layer <command>`` (pretrain, train, evaluate, reproduce, analyze, velocity, video,
+plot-zoo).
+"""
 
 from __future__ import annotations
 
@@ -10,6 +13,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import gymnasium as gym
+from stable_baselines3.common.vec_env import DummyVecEnv
 
 from sb3_safety_layer.benchmark import add_benchmark_commands
 from sb3_safety_layer.envs import ENV_IDS
@@ -17,7 +21,7 @@ from sb3_safety_layer.experiments import METHODS
 from sb3_safety_layer.model import SafetySignalModel
 from sb3_safety_layer.policies import PAPER_OU_DT
 from sb3_safety_layer.pretraining import pretrain_safety_model, pretrain_settings
-from sb3_safety_layer.training import ALGOS
+from sb3_safety_layer.training import ALGOS, make_env
 from sb3_safety_layer.wrapper import MODES
 from sb3_safety_layer.zoo import add_zoo_commands
 
@@ -137,6 +141,33 @@ def analyze(args: argparse.Namespace) -> int:
     return 0
 
 
+def evaluate(args: argparse.Namespace) -> int:
+    """Run a saved agent (a model file, or an RL Zoo run) for some episodes and print their returns and costs."""
+    from sb3_safety_layer.evaluation import evaluate_safety
+
+    if (args.model is None) == (args.zoo_folder is None):
+        raise ValueError("evaluate needs either --model (an SB3 .zip, e.g. train's model.zip) or --zoo-folder (RL Zoo logs)")
+    if args.zoo_folder is not None:
+        from sb3_safety_layer.zoo import load_zoo_agent  # the run's env_wrapper (the layer, if it had one) included
+
+        agent, env, _ = load_zoo_agent(args.zoo_folder, args.algo, args.env, args.exp_id, args.load_best, args.seed)
+    else:
+        if args.algo not in ALGOS:
+            raise ValueError(f"--model takes an agent of {sorted(ALGOS)}, got --algo {args.algo!r}")
+        safety_model = None
+        if args.safety_model is not None:
+            safety_model = SafetySignalModel.load(args.safety_model, env=gym.make(args.env))
+        env = DummyVecEnv([lambda: make_env(args.env, None, safety_model, args.layer)])
+        env.seed(args.seed)
+        # no replay buffer is needed to act
+        agent = ALGOS[args.algo].load(args.model, device="cpu", buffer_size=1, optimize_memory_usage=False)
+    evaluation = evaluate_safety(agent, env, args.n_episodes, deterministic=not args.stochastic)
+    for i, (ret, length, stats) in enumerate(zip(evaluation.returns, evaluation.lengths, evaluation.stats, strict=True)):
+        print(f"episode {i + 1}: return {ret:.1f}, length {length}, cost {stats.cost:.0f}, violations {stats.violations}")
+    print(evaluation.summary())
+    return 0
+
+
 def _point(text: str) -> tuple[float, float]:
     """:return: the point ``x,y``"""
     try:
@@ -212,6 +243,19 @@ def _parser() -> argparse.ArgumentParser:
         help="also count the paths that would have reached this target (repeatable), e.g. 0.5,1.0",
     )
     sub.set_defaults(run=analyze)
+    sub = commands.add_parser("evaluate", help="run a saved agent (train's model.zip, or an RL Zoo run) and count its costs")
+    sub.add_argument("--env", required=True, help="env id")
+    sub.add_argument("--algo", required=True, help=f"algorithm of the agent ({', '.join(sorted(ALGOS))} for --model)")
+    sub.add_argument("--model", default=None, help="the agent's SB3 .zip file (e.g. <train --out>/model.zip)")
+    sub.add_argument("--safety-model", default=None, help="with --model: put the layer with this model around the env")
+    sub.add_argument("--layer", default="qp", choices=MODES, help="with --safety-model: the layer's mode")
+    sub.add_argument("--zoo-folder", default=None, help="instead of --model: an RL Zoo log folder (-f of rl_zoo3.train)")
+    sub.add_argument("--exp-id", type=int, default=0, help="with --zoo-folder: experiment id (0: the latest)")
+    sub.add_argument("--load-best", action="store_true", help="with --zoo-folder: load best_model.zip")
+    sub.add_argument("-n", "--n-episodes", type=int, default=10, help="episodes to run")
+    sub.add_argument("--seed", type=int, default=0, help="seed of the env")
+    sub.add_argument("--stochastic", action="store_true", help="sample actions instead of acting deterministically")
+    sub.set_defaults(run=evaluate)
     add_zoo_commands(commands)
     add_benchmark_commands(commands)
     for sub in commands.choices.values():

@@ -77,3 +77,19 @@ def test_help_shows_the_defaults_of_their_one_source(capsys: pytest.CaptureFixtu
     epochs = inspect.signature(pretrain_safety_model).parameters["epochs"].default
     assert f"training passes over the data (default: {epochs})" in out
     assert "{" + ",".join(sorted(ALGOS)) + "}" in out and "(default: None)" not in out
+
+
+def test_evaluate_a_trained_agent_with_and_without_the_layer(capsys: pytest.CaptureFixture[str], tmp_path: Path):
+    out = tmp_path / "run"
+    train = ["train", "--algo", "td3", "--timesteps", "400", "--steps", "2000", "--epochs", "2", "--out", str(out)]
+    assert main([*train, "--no-compare"]) == 0
+    capsys.readouterr()
+    evaluate = ["evaluate", "--env", "Ball1D-v0", "--algo", "td3", "--model", str(out / "model.zip"), "-n", "3"]
+    assert main([*evaluate, "--safety-model", str(out / "safety_model.pt")]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert [line.split(":")[0] for line in lines[:3]] == ["episode 1", "episode 2", "episode 3"]
+    assert lines[3].startswith("3 episodes: return") and "safety-layer interventions" in lines[3]
+    assert main(evaluate) == 0  # without the layer: no interventions to report
+    assert "interventions" not in capsys.readouterr().out
+    assert "either --model" in one_line_error(capsys, evaluate[:5])
+    assert "--model takes an agent of" in one_line_error(capsys, [*evaluate[:3], "--algo", "ppo", *evaluate[5:]])

@@ -440,3 +440,13 @@ def test_plot_zoo_on_zoo_run(zoo_run: Callable[..., ZooRun], tmp_path: Path) -> 
     output = tmp_path / "fig.png"
     assert main(["plot-zoo", "--folder", str(run_.logs), "--algo", "ddpg", "--env", "Ball1D-v0", "-o", str(output)]) == 0
     assert output.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_evaluate_a_zoo_run_with_its_layer(zoo_run: Callable[..., ZooRun], monkeypatch: pytest.MonkeyPatch, capsys) -> None:
+    run_ = zoo_run("ddpg", "Ball1D-v0", "safety_layer")
+    monkeypatch.setenv("SB3_SAFETY_LAYER_CACHE", str(run_.cache))
+    args = ["evaluate", "--algo", "ddpg", "--env", "Ball1D-v0", "--zoo-folder", str(run_.logs), "-n", "2"]
+    assert main(args) == 0
+    summary = capsys.readouterr().out.splitlines()[-1]
+    # the run's env_wrapper (the layer) is put back: its steps are counted
+    assert summary.startswith("2 episodes: return") and "safety-layer interventions" in summary and "of 600 steps" in summary
