@@ -3,9 +3,10 @@ The velocity benchmark: SAC and TD3 with and without the safety layer on the vel
 ``python -m sb3_safety_layer velocity``. Safe exploration is judged by the cost *during* training: every run counts
 its over-limit steps from the first step on.
 
-Each run writes ``<out>/<env>/<algo>_<method>/seed_<seed>/``: ``monitor.csv`` while it trains, then ``result.json``
-when it finishes (and, with the layer, ``safety_model.pt``, the pre-trained model). A run whose ``result.json``
-exists is skipped, so an interrupted benchmark resumes where it stopped. After every run the command rewrites
+Each run writes ``<out>/<env>/<algo>_<method>/seed_<seed>/``: ``monitor.csv`` and TensorBoard logs (``tb/``: the
+``safety/*`` tags of :class:`~sb3_safety_layer.callbacks.SafetyMetricsCallback` and of the refits) while it trains,
+then ``result.json`` when it finishes (and, with the layer, ``safety_model.pt``, the pre-trained model). A run whose
+``result.json`` exists is skipped, so an interrupted benchmark resumes where it stopped. After every run the command rewrites
 ``<out>/episodes.csv`` (one row per training episode), ``<out>/summary.md`` and ``<out>/<env>/learning_curves.png``
 (return and cumulative cost against steps) from every finished run in ``<out>``.
 """
@@ -85,7 +86,7 @@ def _agent(run: BenchmarkRun, env: gym.Env) -> BaseAlgorithm:
     if run.algo == "td3":
         dim = int(np.prod(env.action_space.shape))  # type: ignore[arg-type]
         kwargs["action_noise"] = NormalActionNoise(np.zeros(dim), 0.1 * np.ones(dim))
-    return ALGOS[run.algo]("MlpPolicy", env, seed=run.seed, verbose=0, **kwargs)
+    return ALGOS[run.algo]("MlpPolicy", env, seed=run.seed, verbose=0, tensorboard_log=str(run.folder / "tb"), **kwargs)
 
 
 def train_run(run: BenchmarkRun) -> dict[str, Any]:

@@ -2,6 +2,7 @@ import csv
 import json
 
 import pytest
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 from sb3_safety_layer.cli import main
 
@@ -23,6 +24,10 @@ def test_velocity_command_runs_resumes_and_writes_its_files(tmp_path, capsys):
     assert layer["steps"] == 600 and 0.0 <= layer["over_limit_share"] <= 1.0 and len(layer["pretrain_margin"]) == 1
     assert len(layer["refits"]) == 1 and "safety/model_r2" in layer["refits"][0]  # one refit at step 600
     assert (out / expected[0] / "safety_model.pt").is_file() and not (out / expected[1] / "safety_model.pt").exists()
+    (events,) = (out / expected[0] / "tb").glob("*/events.out.tfevents.*")  # TensorBoard, the safety tags included
+    accumulator = EventAccumulator(str(events.parent))
+    accumulator.Reload()
+    assert {"safety/cumulative_violations", "safety/intervention_rate"} <= set(accumulator.Tags()["scalars"])
     with open(out / "episodes.csv", newline="") as file:
         rows = list(csv.DictReader(file))
     assert {(row["algo"], row["method"]) for row in rows} == {(a, m) for a in ("sac", "td3") for m in ("layer", "plain")}
