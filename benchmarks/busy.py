@@ -10,7 +10,6 @@ Run alone with ``python benchmarks/busy.py`` (it keeps one core busy itself for 
 
 import argparse
 import os
-import re
 import subprocess
 import sys
 import tempfile
@@ -21,28 +20,25 @@ SPIN = "while True: pass"
 REPO = Path(__file__).resolve().parents[1]
 
 
-def timed(argv: list[str]) -> tuple[float, str]:
-    """:return: the wall time of a command and its output"""
+def timed(argv: list[str]) -> float:
+    """:return: the wall time of a command"""
     start = time.perf_counter()
-    result = subprocess.run(argv, capture_output=True, text=True, check=True)
-    return time.perf_counter() - start, result.stdout
+    subprocess.run(argv, capture_output=True, text=True, check=True)
+    return time.perf_counter() - start
 
 
 def measure(folder: Path, steps: int) -> dict[str, float]:
     """:return: the seconds of pre-training and of training, and the training steps per second"""
     python = [sys.executable, "-m", "sb3_safety_layer"]
-    pretrain, _ = timed([*python, "pretrain", "--env", "Ball1D-v0", "--output", str(folder / "model.pt")])
+    pretrain = timed([*python, "pretrain", "--env", "Ball1D-v0", "--output", str(folder / "model.pt")])
     model = ["--safety-model", str(folder / "model.pt")]
-    train, out = timed(
-        [*python, "train", "--env", "Ball1D-v0", "--timesteps", str(steps), "--out", str(folder / "run"), *model]
-    )
-    match = re.search(r"in (\d+) s", out)
-    seconds = float(match.group(1)) if match else train
+    run = ["--env", "Ball1D-v0", "--timesteps", str(steps), "--out", str(folder / "run"), *model, "--no-compare"]
+    train = timed([*python, "train", *run])  # the layer run alone; its wall time includes the start of the process
     zoo = [sys.executable, "-m", "rl_zoo3.train", "--algo", "ddpg", "--env", "Ball1D-v0", "--gym-packages", "sb3_safety_layer"]
     zoo += ["-conf", str(REPO / "zoo_configs" / "ddpg_safety_layer.py"), "-n", str(steps), "-f", str(folder / "zoo")]
     os.environ["SB3_SAFETY_LAYER_CACHE"] = str(folder / "cache")  # each measurement pre-trains its own model
-    zoo_seconds, _ = timed(zoo)
-    return {"pretrain": pretrain, "train": train, "steps/s": steps / max(seconds, 1e-9), "zoo": zoo_seconds}
+    zoo_seconds = timed(zoo)
+    return {"pretrain": pretrain, "train": train, "steps/s": steps / train, "zoo": zoo_seconds}
 
 
 def main() -> None:
