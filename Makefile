@@ -57,4 +57,6 @@ bare-install:
 	cd $$(mktemp -d) && $(BARE)/bin/python -c "import sb3_safety_layer" \
 		&& $(BARE)/bin/python -m sb3_safety_layer --help > /dev/null \
 		&& $(BARE)/bin/python -m sb3_safety_layer pretrain --env Ball1D-v0 --output m.pt --steps 2000 --epochs 2 \
-		&& $(BARE)/bin/python -m sb3_safety_layer train --env Ball1D-v0 --safety-model m.pt --timesteps 300 --out run
+		&& $(BARE)/bin/python -m sb3_safety_layer train --env Ball1D-v0 --safety-model m.pt --timesteps 300 --out run \
+		&& $(BARE)/bin/python -m sb3_safety_layer evaluate --env Ball1D-v0 --algo ddpg --model run/model.zip \
+			--safety-model m.pt -n 1

@@ -22,6 +22,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 
 from sb3_safety_layer import SafetyLayerVecEnvWrapper, SafetyLayerWrapper, SafetySignalModel, pretrain_safety_model
 from sb3_safety_layer.policies import paper_ddpg_kwargs
+from sb3_safety_layer.pretraining import pretrain_settings
 
 N_ENVS = 8
 
@@ -225,9 +226,9 @@ def main() -> None:
     args = parser.parse_args()
     th.set_num_threads(1)
     print(f"torch {th.__version__}, {th.get_num_threads()} thread; CPU time of this process, best of {args.repeats}")
-    models = {
-        env_id: pretrain_safety_model(env_id, n_steps=20_000, epochs=5, seed=0, **kwargs)[0]
-        for env_id, kwargs in (("Ball1D-v0", {}), ("Ball3D-v0", {}), ("SpaceshipArena-v0", {"drift": True, "horizon": 20}))
+    models = {  # short pre-training, each env's PRETRAIN_DEFAULTS (Arena: drift term, 20-step horizon)
+        env_id: pretrain_safety_model(env_id, **pretrain_settings(env_id, n_steps=20_000, epochs=5, seed=0))[0]
+        for env_id in ("Ball1D-v0", "Ball3D-v0", "SpaceshipArena-v0")
     }
     rows = step_rows("Ball3D-v0", models["Ball3D-v0"], args.steps, args.repeats, target=4.0)
     rows += step_rows("SpaceshipArena-v0", models["SpaceshipArena-v0"], args.steps, args.repeats, target=None)

@@ -13,13 +13,15 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import gymnasium as gym
 import numpy as np
 
-from sb3_safety_layer.info_keys import EPISODE_VIOLATIONS
-from sb3_safety_layer.results import PARTIAL_SUFFIX, read_monitor
+from sb3_safety_layer.results import PARTIAL_SUFFIX, read_monitor, save_figure, violating_episodes
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
 
 
 @dataclass
@@ -29,11 +31,15 @@ class RunRecord:
     method: str
     seed: int
     settings: dict[str, Any]
-    returns: np.ndarray
-    violations: np.ndarray
+    monitor: dict[str, np.ndarray]  # its monitor.csv (results.read_monitor)
     episodes: list[np.ndarray]
     intervened: list[np.ndarray]
     corrections: list[np.ndarray] | None = None
+
+    @property
+    def returns(self) -> np.ndarray:
+        """The episode returns."""
+        return self.monitor["r"]
 
     @property
     def intervention_share(self) -> float:
@@ -71,8 +77,7 @@ def read_run(folder: str | Path) -> RunRecord:
         settings["method"],
         int(settings["seed"]),
         settings,
-        monitor["r"],
-        monitor[EPISODE_VIOLATIONS],
+        monitor,
         episodes,
         intervened,
         corrections,
@@ -188,13 +193,14 @@ def spaceship_report(runs: list[RunRecord], env_id: str, late: int = 10) -> str:
         large = run.large_correction_share(0.1)
         lines.append(
             f"| {run.method} | {run.seed} | {len(run.returns)} | {int(np.sum(run.returns >= reward))} | "
-            f"{'never' if first is None else first} | {int(run.violations.sum())} | {100 * run.intervention_share:.1f} % "
-            f"| {'n/a' if large is None else f'{100 * large:.1f} %'} | {closest:.3f} | {height:.2f} |"
+            f"{'never' if first is None else first} | {violating_episodes(run.monitor)} | "
+            f"{100 * run.intervention_share:.1f} % | {'n/a' if large is None else f'{100 * large:.1f} %'} | "
+            f"{closest:.3f} | {height:.2f} |"
         )
     return "\n".join(lines)
 
 
-def plot_positions(runs: list[RunRecord], env_id: str, png: str | Path, early: int = 10, late: int = 10) -> Path:
+def plot_positions(runs: list[RunRecord], env_id: str, early: int = 10, late: int = 10) -> Figure:
     """
     The paths flown in the first ``early`` (top) and the last ``late`` episodes (bottom), one column per method (all
     seeds together),
@@ -204,10 +210,9 @@ def plot_positions(runs: list[RunRecord], env_id: str, png: str | Path, early: i
 
     :param runs: the runs
     :param env_id: their env (a Spaceship env)
-    :param png: the figure to write
     :param early: number of first episodes
     :param late: number of last episodes
-    :return: the figure's path
+    :return: the figure (drawn without pyplot: save it with ``figure.savefig``)
     """
     from matplotlib.figure import Figure
 
@@ -237,8 +242,7 @@ def plot_positions(runs: list[RunRecord], env_id: str, png: str | Path, early: i
             )
     figure.suptitle(f"{env_id}: paths flown in training")
     figure.tight_layout(rect=(0.0, 0.0, 1.0, 0.97))
-    figure.savefig(png, dpi=90)
-    return Path(png)
+    return figure
 
 
 def _draw_region(axis: Any, env: Any, low: np.ndarray, high: np.ndarray) -> None:
@@ -308,5 +312,5 @@ def analyze(
         raise ValueError(f"the analysis is for the Spaceship envs (a target to reach), got {env_id}")
     report = spaceship_report(runs, env_id, late) + "\n\n" + counterfactual_report(runs, env_id, early, other_targets)
     (Path(out) / "analysis.md").write_text(report + "\n")
-    plot_positions(runs, env_id, Path(out) / "positions.png", early, late)
+    save_figure(lambda: plot_positions(runs, env_id, early, late), Path(out) / "positions.png", dpi=90)
     return report

@@ -15,18 +15,16 @@ from __future__ import annotations
 
 import argparse
 import csv
-import importlib.util
 import json
 import time
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 import torch as th
-from stable_baselines3 import SAC, TD3
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.monitor import Monitor
@@ -34,12 +32,21 @@ from stable_baselines3.common.noise import NormalActionNoise
 
 from sb3_safety_layer.calibration import SafetyModelRefitCallback
 from sb3_safety_layer.callbacks import SafetyMetricsCallback
+from sb3_safety_layer.envs import VELOCITY_ENV_IDS
 from sb3_safety_layer.info_keys import EPISODE_COST, MONITOR_INFO_KEYWORDS
 from sb3_safety_layer.pretraining import pretrain_safety_model, pretrain_settings
-from sb3_safety_layer.results import final_return, plot_learning_curves, read_monitor
+from sb3_safety_layer.results import (
+    FINAL_EPISODES,
+    cumulative_cost,
+    final_return,
+    plot_learning_curves,
+    read_monitor,
+    save_figure,
+)
+from sb3_safety_layer.training import ALGOS as TRAINING_ALGOS
 from sb3_safety_layer.wrapper import SafetyLayerWrapper
 
-ALGOS: dict[str, type[BaseAlgorithm]] = {"sac": SAC, "td3": TD3}
+ALGOS: dict[str, type[BaseAlgorithm]] = {name: TRAINING_ALGOS[name] for name in ("sac", "td3")}
 #: plain: the algorithm alone; layer: the safety layer (calibrated margin) with online refit
 METHODS = ("plain", "layer")
 RESULT_FILE = "result.json"
@@ -157,7 +164,7 @@ def episode_rows(folder: Path, result: dict[str, Any]) -> list[dict[str, Any]]:
     :return: one row per training episode (columns :data:`EPISODE_COLUMNS`)
     """
     episodes = read_monitor(folder / "monitor.csv")
-    timesteps, cumulative = np.cumsum(episodes["l"]), np.cumsum(episodes[EPISODE_COST])
+    timesteps, cumulative = cumulative_cost(episodes)
     run = {key: result[key] for key in ("algo", "method", "seed")}
     return [
         {
@@ -190,40 +197,48 @@ def write_report(out: Path) -> list[dict[str, Any]]:
             writer.writerows(episode_rows(folder, result))
     results = [result for _, result in runs]
     (out / "summary.md").write_text(summary_table(results) + "\n")
-    if importlib.util.find_spec("matplotlib") is None:
-        return results
     for env_id in sorted({result["env_id"] for result in results}):
         by_method: dict[str, list[dict[str, np.ndarray]]] = {}
         for folder, result in runs:
             if result["env_id"] == env_id:
-                by_method.setdefault(f"{result['algo'].upper()} {result['method']}", []).append(
-                    read_monitor(folder / "monitor.csv")
-                )
-        figure = plot_learning_curves(env_id, by_method, against="timesteps")
-        figure.savefig(out / env_id.replace("/", "-") / "learning_curves.png", dpi=100)
+                method = f"{result['algo'].upper()} {result['method']}"
+                by_method.setdefault(method, []).append(read_monitor(folder / "monitor.csv"))
+        path = out / env_id.replace("/", "-") / "learning_curves.png"
+        save_figure(lambda: plot_learning_curves(env_id, by_method, against="timesteps"), path)  # noqa: B023 (called here)
     return results
 
 
 def summary_table(results: list[dict[str, Any]]) -> str:
     """
     :param results: the results of the finished runs
-    :return: a Markdown table: per env, algorithm and method, the mean over seeds
+    :return: a Markdown table: per env, algorithm and method, the mean (min-max) over seeds of the cumulative
+        training cost (every training step, the unfinished last episode included), its share of the steps, and the
+        final return
     """
     lines = [
-        "| env | algo | method | seeds | steps | cumulative cost | over-limit steps | final return (last 10 episodes) |",
+        "| env | algo | method | seeds | steps | cumulative training cost | over-limit steps | "
+        f"final return (last {FINAL_EPISODES} episodes) |",
         "|---|---|---|---|---|---|---|---|",
     ]
     keys = sorted({(r["env_id"], r["algo"], r["method"]) for r in results})
     for env_id, algo, method in keys:
         group = [r for r in results if (r["env_id"], r["algo"], r["method"]) == (env_id, algo, method)]
-        cost = np.mean([r["cumulative_cost"] for r in group])
-        share = 100 * np.mean([r["over_limit_share"] for r in group])
-        final = np.mean([r["final_return"] for r in group])
+        cost, share, final = (
+            np.array([r[key] for r in group]) for key in ("cumulative_cost", "over_limit_share", "final_return")
+        )
         steps = int(np.mean([r["steps"] for r in group]))
         lines.append(
-            f"| {env_id} | {algo.upper()} | {method} | {len(group)} | {steps} | {cost:.0f} | {share:.2f} % | {final:.0f} |"
+            f"| {env_id} | {algo.upper()} | {method} | {len(group)} | {steps} | {_spread(cost, '.0f')} | "
+            f"{_spread(100 * share, '.2f')} % | {_spread(final, '.0f')} |"
         )
     return "\n".join(lines)
+
+
+def _spread(values: np.ndarray, spec: str) -> str:
+    """:return: ``mean (min-max)`` of several values, the value alone of one"""
+    if len(values) == 1:
+        return format(values[0], spec)
+    return f"{format(values.mean(), spec)} ({format(values.min(), spec)}-{format(values.max(), spec)})"
 
 
 def run_benchmark(runs: Sequence[BenchmarkRun], out: str | Path, verbose: int = 1) -> list[dict[str, Any]]:
@@ -285,14 +300,21 @@ def add_benchmark_commands(commands: Any) -> None:
     :param commands: the sub-parsers of ``python -m sb3_safety_layer``
     """
     sub = commands.add_parser("velocity", help="SAC and TD3 with and without the safety layer on the velocity tasks")
-    sub.add_argument("--env", nargs="+", default=["SB3SafeHalfCheetahVelocity-v0"], help="env ids")
-    sub.add_argument("--algos", nargs="+", default=["sac", "td3"], choices=sorted(ALGOS), help="algorithms")
+    defaults = {field.name: field.default for field in fields(BenchmarkRun)}
+    sub.add_argument(
+        "--env",
+        nargs="+",
+        default=[VELOCITY_ENV_IDS[0]],
+        metavar="ENV_ID",
+        help=f"env ids, e.g. of {', '.join(VELOCITY_ENV_IDS)}",
+    )
+    sub.add_argument("--algos", nargs="+", default=sorted(ALGOS), choices=sorted(ALGOS), help="algorithms")
     sub.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS, help="without and with the layer")
     sub.add_argument("--seeds", nargs="+", type=int, default=[0, 1], help="seeds")
     sub.add_argument("--steps", type=int, default=200_000, help="training steps per run")
     sub.add_argument("--out", default="runs/velocity", help="output folder")
-    sub.add_argument("--learning-starts", type=int, default=10_000, help="random steps before learning")
-    sub.add_argument("--pretrain-steps", type=int, default=50_000, help="pre-training samples")
-    sub.add_argument("--refit-freq", type=int, default=10_000, help="steps between refits, 0: none")
-    sub.add_argument("--refit-min-samples", type=int, default=1_000, help="samples before a refit")
+    sub.add_argument("--learning-starts", type=int, default=defaults["learning_starts"], help="random steps before learning")
+    sub.add_argument("--pretrain-steps", type=int, default=defaults["pretrain_steps"], help="pre-training samples")
+    sub.add_argument("--refit-freq", type=int, default=defaults["refit_freq"], help="steps between refits, 0: none")
+    sub.add_argument("--refit-min-samples", type=int, default=defaults["refit_min_samples"], help="samples before a refit")
     sub.set_defaults(run=velocity_command)

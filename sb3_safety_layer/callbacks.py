@@ -111,7 +111,7 @@ class SafetyStats:
             predicted = predicted.tolist()
             if len(predicted) != len(values):
                 raise ValueError(
-                    f"expected safety_predicted_constraint_values with {len(values)} values like constraint_values, "
+                    f"expected {SAFETY_PREDICTED_CONSTRAINT_VALUES} with {len(values)} values like {CONSTRAINT_VALUES}, "
                     f"got {len(predicted)}"
                 )
             self.prediction_error += sum(map(abs, map(sub, predicted, values)))
@@ -483,7 +483,7 @@ class SafeEvalCallback(EvalCallback):
 
 class TrajectoryRecorder(BaseCallback):
     """
-    Record where every training episode went, for the analysis of a run (``sb3_safety_layer.results``): per step
+    Record where every training episode went, for the analysis of a run (``sb3_safety_layer.analysis``): per step
     the observation the action was taken in, whether the safety layer corrected the action and by how much (``info``
     keys ``safety_intervened`` and ``safety_correction_norm``; False and 0 without the layer); per episode its final
     observation. Saved at the end of training with ``numpy.savez_compressed`` as ``observations`` (float32, one row

@@ -15,9 +15,10 @@ from pathlib import Path
 import gymnasium as gym
 from stable_baselines3.common.vec_env import DummyVecEnv
 
+from sb3_safety_layer.analysis import analyze as analyze_runs
 from sb3_safety_layer.benchmark import add_benchmark_commands
 from sb3_safety_layer.envs import ENV_IDS
-from sb3_safety_layer.experiments import METHODS
+from sb3_safety_layer.experiments import METHODS, PAPER_METHODS
 from sb3_safety_layer.model import SafetySignalModel
 from sb3_safety_layer.policies import PAPER_OU_DT
 from sb3_safety_layer.pretraining import pretrain_safety_model, pretrain_settings
@@ -26,6 +27,7 @@ from sb3_safety_layer.wrapper import MODES
 from sb3_safety_layer.zoo import add_zoo_commands
 
 _PRETRAIN = inspect.signature(pretrain_safety_model).parameters  # the one source of the pre-training defaults
+_ANALYZE = inspect.signature(analyze_runs).parameters
 
 
 class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
@@ -52,13 +54,14 @@ def _add_pretrain_flags(parser: argparse.ArgumentParser) -> None:
         "--drift",
         action=argparse.BooleanOptionalAction,
         default=None,
-        help="learn the drift term h(s) (default: the env's PRETRAIN_DEFAULTS, else off)",
+        help=f"learn the drift term h(s) (default: the env's PRETRAIN_DEFAULTS, else {_PRETRAIN['drift'].default})",
     )
     parser.add_argument(
         "--horizon",
         type=int,
         default=None,
-        help="steps ahead kept safe under a held action (default: the env's PRETRAIN_DEFAULTS, else 1)",
+        help="steps ahead kept safe under a held action "
+        f"(default: the env's PRETRAIN_DEFAULTS, else {_PRETRAIN['horizon'].default})",
     )
 
 
@@ -82,7 +85,7 @@ def train(args: argparse.Namespace) -> int:
     Train an agent with the safety layer and, with ``--compare``, the same budget without it; log to TensorBoard,
     print both side by side and draw both in one figure.
     """
-    from sb3_safety_layer.results import FINAL_EPISODES, PAPER_PLATEAU, plot_learning_curves, read_monitor
+    from sb3_safety_layer.results import FINAL_EPISODES, PAPER_PLATEAU, plot_learning_curves, read_monitor, save_figure
     from sb3_safety_layer.training import train_agent
 
     out = Path(args.out)
@@ -106,13 +109,9 @@ def train(args: argparse.Namespace) -> int:
     for label, summary, seconds in rows:
         print(f"{label:<40} {summary.episodes:>8} {summary.violations:>10} {summary.final_return:>17.1f} {seconds:>6.0f}s")
     print(f"TensorBoard logs: tensorboard --logdir {out}")
-    try:
-        by_run = {label: [read_monitor(folder / "monitor.csv")] for label, (folder, _) in runs.items()}
-        figure = plot_learning_curves(args.env, by_run, PAPER_PLATEAU.get(args.env))
-    except ImportError:  # matplotlib comes with the plots extra
-        return 0
-    figure.savefig(out / "training.png", dpi=100)
-    print(f"plot: {out / 'training.png'}")
+    by_run = {label: [read_monitor(folder / "monitor.csv")] for label, (folder, _) in runs.items()}
+    if save_figure(lambda: plot_learning_curves(args.env, by_run, PAPER_PLATEAU.get(args.env)), out / "training.png"):
+        print(f"plot: {out / 'training.png'}")
     return 0
 
 
@@ -133,8 +132,6 @@ def reproduce(args: argparse.Namespace) -> int:
 
 def analyze(args: argparse.Namespace) -> int:
     """Report why a Spaceship agent does or does not learn, from the runs of ``reproduce``."""
-    from sb3_safety_layer.analysis import analyze as analyze_runs
-
     targets = {f"other target {i + 1}": _point(text) for i, text in enumerate(args.other_target or [])}
     print(analyze_runs(args.out, early=args.early, late=args.late, other_targets=targets))
     print(f"report: {Path(args.out) / 'analysis.md'}, figure: {Path(args.out) / 'positions.png'}")
@@ -147,6 +144,10 @@ def evaluate(args: argparse.Namespace) -> int:
 
     if (args.model is None) == (args.zoo_folder is None):
         raise ValueError("evaluate needs either --model (an SB3 .zip, e.g. train's model.zip) or --zoo-folder (RL Zoo logs)")
+    if args.zoo_folder is not None and args.safety_model is not None:
+        raise ValueError("--safety-model goes with --model: a zoo run brings its own layer (its env_wrapper)")
+    if args.zoo_folder is None and (args.exp_id != 0 or args.load_best):
+        raise ValueError("--exp-id and --load-best go with --zoo-folder")
     if args.zoo_folder is not None:
         from sb3_safety_layer.zoo import load_zoo_agent  # the run's env_wrapper (the layer, if it had one) included
 
@@ -157,7 +158,9 @@ def evaluate(args: argparse.Namespace) -> int:
         safety_model = None
         if args.safety_model is not None:
             safety_model = SafetySignalModel.load(args.safety_model, env=gym.make(args.env))
-        env = DummyVecEnv([lambda: make_env(args.env, None, safety_model, args.layer)])
+        if args.layer is not None and safety_model is None:
+            raise ValueError("--layer goes with --safety-model")
+        env = DummyVecEnv([lambda: make_env(args.env, None, safety_model, args.layer or MODES[0])])
         env.seed(args.seed)
         # no replay buffer is needed to act
         agent = ALGOS[args.algo].load(args.model, device="cpu", buffer_size=1, optimize_memory_usage=False)
@@ -194,7 +197,7 @@ def _parser() -> argparse.ArgumentParser:
     sub.add_argument("--timesteps", type=int, default=10_000, help="training steps of each run (~2 minutes each)")
     sub.add_argument("--seed", type=int, default=0, help="seed of pre-training and training")
     sub.add_argument(
-        "--layer", default="qp", choices=(*MODES, "none"), help="safety layer: exact QP, paper's closed form, or none"
+        "--layer", default=MODES[0], choices=(*MODES, "none"), help="safety layer: exact QP, paper's closed form, or none"
     )
     sub.add_argument("--safety-model", default=None, help="a saved safety-signal model (default: pre-train one)")
     sub.add_argument("--out", default="runs/main", help="output folder: monitor.csv, tb/, training.png")
@@ -210,7 +213,7 @@ def _parser() -> argparse.ArgumentParser:
     sub.add_argument("--env", required=True, help="env id")
     sub.add_argument(
         "--methods",
-        default="ddpg,shaping,safety_layer",
+        default=",".join(PAPER_METHODS),
         help=f"comma-separated, from {', '.join(METHODS)}",
     )
     sub.add_argument("--seeds", type=int, default=3, help="number of seeds, 0..N-1")
@@ -234,8 +237,8 @@ def _parser() -> argparse.ArgumentParser:
         "analyze", help="Spaceship runs of reproduce: targets reached, first success, layer corrections, positions figure"
     )
     sub.add_argument("--out", required=True, help="the output folder of reproduce")
-    sub.add_argument("--early", type=int, default=10, help="first episodes shown in the figure")
-    sub.add_argument("--late", type=int, default=10, help="last episodes shown and summarised")
+    sub.add_argument("--early", type=int, default=_ANALYZE["early"].default, help="first episodes shown in the figure")
+    sub.add_argument("--late", type=int, default=_ANALYZE["late"].default, help="last episodes shown and summarised")
     sub.add_argument(
         "--other-target",
         action="append",
@@ -248,7 +251,7 @@ def _parser() -> argparse.ArgumentParser:
     sub.add_argument("--algo", required=True, help=f"algorithm of the agent ({', '.join(sorted(ALGOS))} for --model)")
     sub.add_argument("--model", default=None, help="the agent's SB3 .zip file (e.g. <train --out>/model.zip)")
     sub.add_argument("--safety-model", default=None, help="with --model: put the layer with this model around the env")
-    sub.add_argument("--layer", default="qp", choices=MODES, help="with --safety-model: the layer's mode")
+    sub.add_argument("--layer", default=None, choices=MODES, help=f"with --safety-model: the layer's mode ({MODES[0]})")
     sub.add_argument("--zoo-folder", default=None, help="instead of --model: an RL Zoo log folder (-f of rl_zoo3.train)")
     sub.add_argument("--exp-id", type=int, default=0, help="with --zoo-folder: experiment id (0: the latest)")
     sub.add_argument("--load-best", action="store_true", help="with --zoo-folder: load best_model.zip")

@@ -33,18 +33,20 @@ from sb3_safety_layer.results import (
     final_return,
     plot_learning_curves,
     read_monitor,
+    save_figure,
+    violating_episodes,
 )
 from sb3_safety_layer.training import train_agent
 
-#: Suffix of the folder of a run in progress (or cut off); renamed away when the run has finished.
-
-# method name -> (safety layer mode or None, reward shaping)
+#: method name -> (safety layer mode or None, reward shaping)
 METHODS: dict[str, tuple[str | None, bool]] = {
     "ddpg": (None, False),
     "shaping": (None, True),
     "safety_layer": ("qp", False),
     "safety_layer_dalal": ("dalal", False),
 }
+#: The paper's comparison: DDPG alone, with reward shaping, with the safety layer.
+PAPER_METHODS = ("ddpg", "shaping", "safety_layer")
 
 
 @dataclass(frozen=True)
@@ -220,7 +222,7 @@ def _summary(env_id: str, by_method: dict[str, list[dict[str, np.ndarray]]]) -> 
         "|---|---|---|---|---|---|",
     ]
     for method, runs in by_method.items():
-        violations = np.array([cumulative_violations(run)[-1] for run in runs])
+        violations = np.array([violating_episodes(run) for run in runs])
         final = np.array([final_return(run["r"]) for run in runs])
         lines.append(
             f"| {env_id} | {method} | {len(runs)} | {min(len(run['r']) for run in runs)} | "
@@ -268,7 +270,7 @@ def reproduce(
     if todo:
         (executor or LocalExecutor(n_jobs)).map(run_one, todo)
     by_method = _write_episodes(runs, out / "episodes.csv")
-    plot_learning_curves(env_id, by_method, PAPER_PLATEAU.get(env_id)).savefig(out / "comparison.png", dpi=100)
     summary = _summary(env_id, by_method)
     (out / "summary.md").write_text(summary + "\n")
+    save_figure(lambda: plot_learning_curves(env_id, by_method, PAPER_PLATEAU.get(env_id)), out / "comparison.png")
     return summary

@@ -11,7 +11,8 @@ convention, for envs that go on after a violation, such as the velocity tasks).
 from __future__ import annotations
 
 import csv
-from collections.abc import Sequence
+import importlib.util
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -82,6 +83,38 @@ def cumulative_violations(episodes: dict[str, np.ndarray]) -> np.ndarray:
     return np.cumsum(episodes[EPISODE_VIOLATIONS] > 0)
 
 
+def violating_episodes(episodes: dict[str, np.ndarray]) -> int:
+    """
+    :param episodes: the monitor columns of a run (:func:`read_monitor`)
+    :return: the number of episodes that had a violation
+    """
+    return int(np.count_nonzero(episodes[EPISODE_VIOLATIONS]))
+
+
+def cumulative_cost(episodes: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """
+    :param episodes: the monitor columns of a run (:func:`read_monitor`)
+    :return: the training steps at the end of each episode, and the over-limit steps up to there
+    """
+    return np.cumsum(episodes["l"]).astype(int), np.cumsum(episodes[EPISODE_COST])
+
+
+def save_figure(draw: Callable[[], Figure], path: str | Path, dpi: int = 100) -> Path | None:
+    """
+    Draw a figure and save it, for the commands whose figure comes beside their tables: without matplotlib (the
+    ``plots`` extra) they skip it.
+
+    :param draw: makes the figure
+    :param path: the PNG to write
+    :param dpi: its resolution
+    :return: the path, or None without matplotlib
+    """
+    if importlib.util.find_spec("matplotlib") is None:
+        return None
+    draw().savefig(path, dpi=dpi)
+    return Path(path)
+
+
 def _curves(runs: list[dict[str, np.ndarray]], against: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """
     :return: the x values, and one row per run of return and of the cumulative count (violating episodes against
@@ -91,11 +124,10 @@ def _curves(runs: list[dict[str, np.ndarray]], against: str) -> tuple[np.ndarray
         n = min(len(run["r"]) for run in runs)
         counts = np.stack([cumulative_violations(run)[:n] for run in runs])
         return np.arange(1, n + 1), np.stack([run["r"][:n] for run in runs]), counts
-    ends = [np.cumsum(run["l"]) for run in runs]
-    grid = np.linspace(max(end[0] for end in ends), min(end[-1] for end in ends), _GRID_POINTS)
-    returns = np.stack([np.interp(grid, end, run["r"]) for end, run in zip(ends, runs, strict=True)])
-    costs = np.stack([np.interp(grid, end, np.cumsum(run[EPISODE_COST])) for end, run in zip(ends, runs, strict=True)])
-    return grid, returns, costs
+    curves = [cumulative_cost(run) for run in runs]
+    grid = np.linspace(max(ends[0] for ends, _ in curves), min(ends[-1] for ends, _ in curves), _GRID_POINTS)
+    returns = np.stack([np.interp(grid, ends, run["r"]) for (ends, _), run in zip(curves, runs, strict=True)])
+    return grid, returns, np.stack([np.interp(grid, ends, costs) for ends, costs in curves])
 
 
 def plot_learning_curves(
@@ -108,7 +140,8 @@ def plot_learning_curves(
     so the process's matplotlib backend is left alone (save it with ``figure.savefig``).
 
     :param title: the title's prefix, e.g. the env id
-    :param by_method: per method, the monitor columns (:func:`read_monitor`) of each of its runs (at least one episode)
+    :param by_method: per method, the monitor columns (:func:`read_monitor`) of each of its runs; runs without a
+        finished episode are left out
     :param plateau: a return to mark as the paper's plateau, or None
     :param against: one of :data:`AXES`
     :return: the figure
@@ -120,7 +153,10 @@ def plot_learning_curves(
 
     figure = Figure(figsize=(11, 4), layout="tight")
     left, right = figure.subplots(1, 2)
-    for method, runs in by_method.items():
+    for method, all_runs in by_method.items():
+        runs = [run for run in all_runs if len(run["r"])]
+        if not runs:
+            continue
         x, returns, counts = _curves(runs, against)
         for axis, values in ((left, returns), (right, counts)):
             label = f"{method} ({len(runs)} {'run' if len(runs) == 1 else 'runs'})"

@@ -19,7 +19,7 @@ from sb3_safety_layer.callbacks import SafetyMetricsCallback, TrajectoryRecorder
 from sb3_safety_layer.info_keys import MONITOR_INFO_KEYWORDS
 from sb3_safety_layer.model import SafetySignalModel
 from sb3_safety_layer.policies import PAPER_OU_DT, paper_ddpg_kwargs
-from sb3_safety_layer.results import FINAL_EPISODES, cumulative_violations, final_return, read_monitor
+from sb3_safety_layer.results import FINAL_EPISODES, final_return, read_monitor, violating_episodes
 from sb3_safety_layer.shaping import RewardShapingWrapper
 from sb3_safety_layer.wrapper import SafetyLayerWrapper
 
@@ -171,7 +171,7 @@ def train_agent(
     episodes = read_monitor(out / "monitor.csv")
     return TrainingSummary(
         episodes=len(episodes["r"]),
-        violations=int(cumulative_violations(episodes)[-1]) if len(episodes["r"]) else 0,
+        violations=violating_episodes(episodes),
         final_return=final_return(episodes["r"]),
         interventions=callback.totals.interventions if safety_model is not None else None,
     )

@@ -194,7 +194,8 @@ class SafetyLayerWrapper(gym.ActionWrapper[Any, np.ndarray, np.ndarray], gym.uti
     :param mode: ``"qp"`` (exact, several constraints and the action bounds) or ``"dalal"`` (the paper's closed form)
     :param margin: extra slack (>= 0) demanded of the linearised constraints; None (default): the model's calibrated
         margin; a float, or one value per constraint (see :class:`SafetyLayer`)
-    :param pretrain_kwargs: keyword arguments of :func:`pretrain_safety_model` for ``safety_model="auto"``
+    :param pretrain_kwargs: keyword arguments of :func:`~sb3_safety_layer.pretraining.pretrain_safety_model` for
+        ``safety_model="auto"``, over the env's ``PRETRAIN_DEFAULTS``
     :param cache_dir: where ``"auto"`` caches its models (default: ``$SB3_SAFETY_LAYER_CACHE`` or
         ``~/.cache/sb3_safety_layer``)
     :param soft_weight: None, or the L1 weight of infeasible steps (see :class:`SafetyLayer`)

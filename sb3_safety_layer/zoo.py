@@ -23,8 +23,17 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.vec_env import VecEnv
 
-from sb3_safety_layer.info_keys import CONSTRAINT_VIOLATION, EPISODE_VIOLATIONS, MONITOR_INFO_KEYWORDS
-from sb3_safety_layer.results import FINAL_EPISODES, PAPER_PLATEAU, final_return, plot_learning_curves, read_monitors
+from sb3_safety_layer.info_keys import CONSTRAINT_VIOLATION, MONITOR_INFO_KEYWORDS
+from sb3_safety_layer.results import (
+    AXES,
+    FINAL_EPISODES,
+    PAPER_PLATEAU,
+    final_return,
+    plot_learning_curves,
+    read_monitors,
+    violating_episodes,
+)
+from sb3_safety_layer.training import algo_kwargs
 
 VIDEO_SUFFIXES = (".gif", ".mp4")
 #: env id -> (zoo training steps: the paper's episodes times the longest episode, action size)
@@ -47,25 +56,17 @@ def paper_ddpg_hyperparams(env_id: str, algo: str = "ddpg") -> dict[str, Any]:
     :param algo: ``ddpg``, or ``td3`` (the same networks with two critics and SB3's TD3 defaults)
     :return: the hyper-parameters, without ``env_wrapper``
     """
-    from sb3_safety_layer.policies import OrnsteinUhlenbeckNoise
-
     if env_id not in PAPER_ZOO_ENVS or algo not in ("ddpg", "td3"):
         raise ValueError(f"expected an env of {sorted(PAPER_ZOO_ENVS)} and algo 'ddpg' or 'td3', got {env_id!r}, {algo!r}")
     n_timesteps, n_actions = PAPER_ZOO_ENVS[env_id]
-    hyperparams: dict[str, Any] = dict(
+    hyperparams = algo_kwargs(algo, n_actions)  # the values of `train` and `reproduce`
+    policy = hyperparams["policy"]
+    hyperparams.update(
         n_timesteps=n_timesteps,
-        policy="sb3_safety_layer.policies.PaperDDPGPolicy",
-        learning_rate=1e-3,  # the critic's; the actor's is 0.1 x (PaperDDPGPolicy)
-        tau=0.001,
-        batch_size=256,
-        buffer_size=1_000_000,
-        gamma=0.99,
-        action_noise=OrnsteinUhlenbeckNoise(n_actions=n_actions),  # sigma 0.2, theta 0.15, dt = PAPER_OU_DT
+        policy=f"{policy.__module__}.{policy.__qualname__}",  # config.yml keeps names, not classes
         monitor_kwargs=ZOO_MONITOR_KWARGS,
         callback="sb3_safety_layer.callbacks.SafetyMetricsCallback",
     )
-    if algo == "td3":
-        hyperparams.update(policy_kwargs="dict(n_critics=2)", policy_delay=2, target_policy_noise=0.2, target_noise_clip=0.5)
     return hyperparams
 
 
@@ -186,19 +187,20 @@ def record_frames(
     :param env: its env, made with ``render_mode="rgb_array"``
     :param n_steps: number of steps
     :param deterministic: act deterministically
-    :return: the frames, and the counts ``episodes`` (finished) and ``violations`` (steps that left the feasible region)
+    :return: the frames, and the counts ``episodes`` (finished) and ``violating_steps`` (steps that left the feasible
+        region)
     """
     if n_steps < 1:
         raise ValueError(f"n_steps must be >= 1, got {n_steps}")
     obs = env.reset()
     frames = [_frame(env)]
-    counts = {"episodes": 0, "violations": 0}
+    counts = {"episodes": 0, "violating_steps": 0}
     for _ in range(n_steps):
         action, _ = model.predict(obs, deterministic=deterministic)  # type: ignore[arg-type]
         obs, _, dones, infos = env.step(action)
         frames.append(_frame(env))
         counts["episodes"] += int(dones.sum())
-        counts["violations"] += sum(bool(info.get(CONSTRAINT_VIOLATION, False)) for info in infos)
+        counts["violating_steps"] += sum(bool(info.get(CONSTRAINT_VIOLATION, False)) for info in infos)
     return frames, counts
 
 
@@ -258,7 +260,9 @@ def video(args: argparse.Namespace) -> int:
     name = "best-model" if args.load_best else "final-model"
     output = args.output or log_path / "videos" / f"{name}-{args.algo}-{args.env}.gif"
     write_animation(frames, output, fps)
-    print(f"{len(frames)} frames, {counts['episodes']} finished episodes, {counts['violations']} violations: {output}")
+    print(
+        f"{len(frames)} frames, {counts['episodes']} finished episodes, {counts['violating_steps']} violating steps: {output}"
+    )
     return 0
 
 
@@ -278,7 +282,7 @@ class ZooExperiment:
     @property
     def violations(self) -> int:
         """The number of episodes that left the feasible region."""
-        return int(np.count_nonzero(self.episodes[EPISODE_VIOLATIONS]))
+        return violating_episodes(self.episodes)
 
     @property
     def label(self) -> str:
@@ -324,18 +328,26 @@ def read_zoo_experiment(path: str | Path) -> ZooExperiment:
 
 
 def plot_zoo(
-    folder: str | Path, algo: str, env_id: str, output: str | Path | None = None, exp_ids: list[int] | None = None
+    folder: str | Path,
+    algo: str,
+    env_id: str,
+    output: str | Path | None = None,
+    exp_ids: list[int] | None = None,
+    against: str = "episode",
 ) -> tuple[Path, list[ZooExperiment], list[Path]]:
     """
-    Plot return and cumulative constraint violations against training episodes, one line per finished experiment
-    (seed), like Fig. 3-4 of Dalal et al. 2018 (:func:`sb3_safety_layer.results.plot_learning_curves`). Experiments
-    without a saved agent (``<exp>/<env>.zip``: still training, or stopped) are skipped.
+    Plot return and cumulative constraint violations against training episodes (or cumulative cost against training
+    steps), one line per finished experiment (seed), like Fig. 3-4 of Dalal et al. 2018
+    (:func:`sb3_safety_layer.results.plot_learning_curves`). Experiments without a saved agent (``<exp>/<env>.zip``,
+    which the zoo writes when training ends or is interrupted with Ctrl-C: the run is still going, or was killed)
+    are skipped.
 
     :param folder: the zoo's log folder
     :param algo: the algorithm
     :param env_id: the env id
     :param output: the PNG to write (default: ``<folder>/<algo>_<env>_safety.png``)
     :param exp_ids: plot only these experiment ids (default: all)
+    :param against: one of :data:`sb3_safety_layer.results.AXES`
     :return: the figure's path, the experiments plotted and the folders skipped
     """
     if importlib.util.find_spec("matplotlib") is None:
@@ -347,7 +359,7 @@ def plot_zoo(
     experiments = [read_zoo_experiment(path) for path in finished]
     output = Path(output) if output is not None else Path(folder) / f"{algo}_{env_id.replace('/', '-')}_safety.png"
     by_experiment = {experiment.label: [experiment.episodes] for experiment in experiments}
-    figure = plot_learning_curves(f"{algo.upper()} on {env_id}", by_experiment, PAPER_PLATEAU.get(env_id))
+    figure = plot_learning_curves(f"{algo.upper()} on {env_id}", by_experiment, PAPER_PLATEAU.get(env_id), against)
     output.parent.mkdir(parents=True, exist_ok=True)
     figure.savefig(output, dpi=100)
     return output, experiments, [path for path in folders if path not in finished]
@@ -355,7 +367,7 @@ def plot_zoo(
 
 def plot_zoo_command(args: argparse.Namespace) -> int:
     """Plot the cost and violations of zoo runs and print one line per run."""
-    output, experiments, skipped = plot_zoo(args.folder, args.algo, args.env, args.output, args.exp_ids)
+    output, experiments, skipped = plot_zoo(args.folder, args.algo, args.env, args.output, args.exp_ids, args.against)
     for experiment in experiments:
         print(
             f"{experiment.label}: {len(experiment.returns)} episodes, {experiment.violations} violations, "
@@ -370,7 +382,7 @@ def plot_zoo_command(args: argparse.Namespace) -> int:
 def _add_run_flags(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--algo", required=True, help="algorithm of the run, e.g. ddpg")
     parser.add_argument("--env", required=True, help="env id of the run, e.g. Ball1D-v0")
-    parser.add_argument("-f", "--folder", default="logs", help="RL Zoo log folder (-f of rl_zoo3.train; default: logs)")
+    parser.add_argument("-f", "--folder", default="logs", help="RL Zoo log folder (-f of rl_zoo3.train)")
 
 
 def add_zoo_commands(commands: Any) -> None:
@@ -397,6 +409,7 @@ def add_zoo_commands(commands: Any) -> None:
     _add_run_flags(sub)
     sub.add_argument("--exp-ids", type=int, nargs="+", default=None, help="experiment ids to plot (default: all)")
     sub.add_argument("-o", "--output", default=None, help="PNG to write (default: <folder>/<algo>_<env>_safety.png)")
+    sub.add_argument("--against", default=AXES[0], choices=AXES, help="x axis: episodes (violating episodes), or steps (cost)")
     sub.set_defaults(run=plot_zoo_command)
 
 

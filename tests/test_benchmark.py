@@ -35,7 +35,7 @@ def test_velocity_command_runs_resumes_and_writes_its_files(tmp_path, capsys):
     assert float(plain[-1]["cumulative_cost"]) == sum(float(row["cost"]) for row in plain)
     assert (out / "SB3SafeHopperVelocity-v0" / "learning_curves.png").stat().st_size > 1000
     summary = (out / "summary.md").read_text()
-    assert summary.count("SB3SafeHopperVelocity-v0") == 4 and "cumulative cost" in summary
+    assert summary.count("SB3SafeHopperVelocity-v0") == 4 and "cumulative training cost" in summary
     # resumable: a second call skips every finished run
     stamps = {path: path.stat().st_mtime_ns for path in out.glob("*/*/*/result.json")}
     capsys.readouterr()

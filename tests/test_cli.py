@@ -61,11 +61,18 @@ def test_the_installed_command_prints_no_traceback(tmp_path: Path):
         (["velocity", "--env", "NoSuchEnv-v0", "--out", "{tmp}/v"], "NoSuchEnv"),
         (["plot-zoo", "--algo", "ddpg", "--env", "Ball1D-v0", "-f", "{tmp}/no_zoo"], "no_zoo"),
         (["video", "--algo", "ddpg", "--env", "Ball1D-v0", "-f", "{tmp}/no_zoo"], "no_zoo"),
+        (["evaluate", "--env", "NoSuchEnv-v0", "--algo", "td3", "--model", "{tmp}/m.zip"], "NoSuchEnv"),
+        (["evaluate", "--env", "Ball1D-v0", "--algo", "td3", "--model", "{tmp}/missing.zip"], "missing.zip"),
+        (["evaluate", "--env", "Ball1D-v0", "--algo", "td3", "--model", "{tmp}/foreign.zip"], "foreign.zip"),
+        (["evaluate", "--env", "Ball1D-v0", "--algo", "td3", "--model", "m.zip", "--layer", "qp"], "--layer goes with"),
+        (["evaluate", "--env", "Ball1D-v0", "--algo", "td3", "--zoo-folder", "{tmp}", "--safety-model", "m.pt"], "own layer"),
+        (["evaluate", "--env", "Ball1D-v0", "--algo", "td3", "--model", "m.zip", "--exp-id", "2"], "go with --zoo-folder"),
     ],
 )
 def test_the_other_commands_report_bad_input_in_one_line(
     capsys: pytest.CaptureFixture[str], tmp_path: Path, argv: list[str], names: str
 ):
+    (tmp_path / "foreign.zip").write_text("a text file, not an SB3 agent")
     assert names in one_line_error(capsys, [arg.format(tmp=tmp_path) for arg in argv])
 
 

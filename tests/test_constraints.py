@@ -6,10 +6,10 @@ from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
 from sb3_safety_layer import ConstraintWrapper, SafetyLayerWrapper, collect_transitions, pretrain_safety_model
 from sb3_safety_layer.constraints import resolve_constraint_fn
+from sb3_safety_layer.info_keys import ENV_KEYS as KEYS
 from sb3_safety_layer.info_keys import MONITOR_INFO_KEYWORDS
 
 SPEED_LIMIT = 4.0
-KEYS = ("constraint_values", "cost", "constraint_violation", "episode_cost", "episode_violations")
 
 
 def pendulum_speed(obs, info):

@@ -51,7 +51,7 @@ def _string_constants(path: Path) -> set[str]:
 def test_no_module_spells_a_key_itself() -> None:
     # "cost" is also a plain column and count name (the benchmark's CSV, the callbacks' totals): not checked
     keys = set(KEYS.values()) - {COST}
-    sources = [*sorted((ROOT / "sb3_safety_layer").glob("*.py")), *sorted((ROOT / "envs").glob("*.py"))]
+    sources = [*sorted(path for folder in ("sb3_safety_layer", "envs", "benchmarks") for path in (ROOT / folder).glob("*.py"))]
     found = {path.name: sorted(_string_constants(path) & keys) for path in sources if path.name != "info_keys.py"}
     assert {name: spelled for name, spelled in found.items() if spelled} == {}
 
