@@ -92,6 +92,6 @@ def test_zoo_configs(algo, variant, tmp_path):
         if variant.endswith("layer"):
             ((name, kwargs),) = saved["env_wrapper"][0].items()
             assert name == "sb3_safety_layer.wrapper.SafetyLayerWrapper" and kwargs["margin"] is None
-            assert kwargs["pretrain_kwargs"] == {"seed": 0, "drift": True}
+            assert kwargs["pretrain_kwargs"] == {"seed": 0}  # auto adds the env's PRETRAIN_DEFAULTS (drift)
         else:
             assert env_wrapper is None
