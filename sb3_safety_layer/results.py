@@ -149,7 +149,7 @@ def plot_learning_curves(
     if against not in AXES:
         raise ValueError(f"against must be one of {AXES}, got {against!r}")
     from matplotlib.figure import Figure
-    from matplotlib.ticker import MaxNLocator
+    from matplotlib.ticker import EngFormatter, MaxNLocator
 
     figure = Figure(figsize=(11, 4), layout="tight")
     left, right = figure.subplots(1, 2)
@@ -171,9 +171,13 @@ def plot_learning_curves(
     )
     left.set(xlabel=xlabel, ylabel="return", title=f"{title}: return")
     right.set(xlabel=xlabel, ylabel=count, title=f"{title}: {what}")
-    right.yaxis.set_major_locator(MaxNLocator(integer=True))
     if against == "episode":
-        left.xaxis.set_major_locator(MaxNLocator(integer=True))
-        right.xaxis.set_major_locator(MaxNLocator(integer=True))
+        for axis in (left.xaxis, right.xaxis, right.yaxis):
+            axis.set_major_locator(MaxNLocator(integer=True))
+    else:  # a safe run's cost and an unconstrained one's lie orders of magnitude apart: both visible
+        right.set_yscale("symlog", linthresh=10)
+        for axis in (left.xaxis, right.xaxis):
+            axis.set_major_formatter(EngFormatter(sep=""))  # 50k, 100k, ...
+        right.set_ylabel(f"{count} (log scale above 10)")
     left.legend(fontsize="small")
     return figure

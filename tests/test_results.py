@@ -47,7 +47,7 @@ def test_curves_against_timesteps_average_runs_of_other_episode_lengths(tmp_path
     assert x[0] == 50 and x[-1] == 100  # the steps both runs reached
     np.testing.assert_allclose(mean, (x / 25) / 2)  # the mean of the short run's cost and the long run's 0
     np.testing.assert_allclose(left.get_lines()[0].get_ydata(), 2.0)
-    assert right.get_ylabel() == "over-limit steps"
+    assert right.get_ylabel() == "over-limit steps (log scale above 10)" and right.get_yscale() == "symlog"
     assert save_figure(lambda: figure, tmp_path / "f.png").stat().st_size > 1000
     with pytest.raises(ValueError, match="against"):
         plot_learning_curves("x", {"a": [short]}, against="seconds")
