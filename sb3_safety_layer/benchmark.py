@@ -19,6 +19,7 @@ import json
 import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, fields
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -204,7 +205,7 @@ def write_report(out: Path) -> list[dict[str, Any]]:
                 method = f"{result['algo'].upper()} {result['method']}"
                 by_method.setdefault(method, []).append(read_monitor(folder / "monitor.csv"))
         path = out / env_id.replace("/", "-") / "learning_curves.png"
-        save_figure(lambda: plot_learning_curves(env_id, by_method, against="timesteps"), path)  # noqa: B023 (called here)
+        save_figure(partial(plot_learning_curves, env_id, by_method, against="timesteps"), path)
     return results
 
 

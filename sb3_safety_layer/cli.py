@@ -22,7 +22,8 @@ from sb3_safety_layer.experiments import METHODS, PAPER_METHODS
 from sb3_safety_layer.model import SafetySignalModel
 from sb3_safety_layer.policies import PAPER_OU_DT
 from sb3_safety_layer.pretraining import pretrain_safety_model, pretrain_settings
-from sb3_safety_layer.training import ALGOS, make_env
+from sb3_safety_layer.results import FINAL_EPISODES, PAPER_PLATEAU, plot_learning_curves, read_monitor, save_figure
+from sb3_safety_layer.training import ALGOS, make_env, train_agent
 from sb3_safety_layer.wrapper import MODES
 from sb3_safety_layer.zoo import add_zoo_commands
 
@@ -85,9 +86,6 @@ def train(args: argparse.Namespace) -> int:
     Train an agent with the safety layer and, with ``--compare``, the same budget without it; log to TensorBoard,
     print both side by side and draw both in one figure.
     """
-    from sb3_safety_layer.results import FINAL_EPISODES, PAPER_PLATEAU, plot_learning_curves, read_monitor, save_figure
-    from sb3_safety_layer.training import train_agent
-
     out = Path(args.out)
     safety_model: SafetySignalModel | None = None
     if args.layer != "none":
