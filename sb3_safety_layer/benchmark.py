@@ -140,6 +140,7 @@ def train_run(run: BenchmarkRun) -> dict[str, Any]:
         final_return=final_return(returns),
         interventions=totals.interventions,
         infeasible=totals.infeasible,
+        infeasible_cost=totals.infeasible_cost,  # the rest of the cost: steps the model predicted safe
     )
     if refit is not None:
         result["refits"] = refit.history

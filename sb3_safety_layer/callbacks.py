@@ -51,7 +51,9 @@ class SafetyStats:
     ``constraint_violation``, or, without that key, a positive cost), ``band_steps`` (steps ending with some
     ``c_i > 0``, inside the safety band) and ``max_constraint_value``. Counted only on steps of the safety layer
     (``layer_steps``): ``interventions``, ``correction_norm`` (sum), ``multi_active_steps`` (>= 2 active
-    constraints), ``infeasible``, and ``prediction_error``: the sum of ``|c_i(s') - predicted_i|`` over the
+    constraints), ``infeasible``, ``infeasible_cost`` (the cost of the infeasible steps: what the layer could not
+    prevent with one action, as opposed to what its model did not foresee), and ``prediction_error``: the sum of
+    ``|c_i(s') - predicted_i|`` over the
     ``predictions`` compared values, where ``predicted`` is ``safety_predicted_constraint_values`` of the same info
     (the layer's prediction of the constraint values that this step's ``constraint_values`` report).
     """
@@ -66,6 +68,7 @@ class SafetyStats:
     correction_norm: float = 0.0
     multi_active_steps: int = 0
     infeasible: int = 0
+    infeasible_cost: float = 0.0
     prediction_error: float = 0.0
     predictions: int = 0
 
@@ -106,6 +109,7 @@ class SafetyStats:
             self.multi_active_steps += 1
         if info.get(SAFETY_INFEASIBLE):
             self.infeasible += 1
+            self.infeasible_cost += info.get(COST, 0.0)
         predicted = info.get(SAFETY_PREDICTED_CONSTRAINT_VALUES)
         if predicted is not None:
             predicted = predicted.tolist()
@@ -133,6 +137,7 @@ class SafetyStats:
         self.correction_norm += other.correction_norm
         self.multi_active_steps += other.multi_active_steps
         self.infeasible += other.infeasible
+        self.infeasible_cost += other.infeasible_cost
         self.prediction_error += other.prediction_error
         self.predictions += other.predictions
 
@@ -202,7 +207,7 @@ class SafetyMetricsCallback(BaseCallback):
       ``safety_solve_time`` in seconds;
     - since training began: ``safety/cumulative_violations`` (the paper's figure), ``safety/episodes``,
       ``safety/cumulative_band_steps``; with the layer ``safety/cumulative_interventions`` and
-      ``safety/cumulative_infeasible``.
+      ``safety/cumulative_infeasible`` and ``safety/cumulative_infeasible_cost``.
 
     Steps only update Python counters; values are recorded at the end of every episode (off-policy algorithms dump
     then), of every rollout (on-policy algorithms dump after it) and of training. The counts can be read
@@ -307,6 +312,7 @@ class SafetyMetricsCallback(BaseCallback):
         if totals.layer_steps > 0:
             self.logger.record("safety/cumulative_interventions", totals.interventions)
             self.logger.record("safety/cumulative_infeasible", totals.infeasible)
+            self.logger.record("safety/cumulative_infeasible_cost", totals.infeasible_cost)
         if self._solve_times.count:
             self.logger.record(SOLVE_TIME_MEAN, self._solve_times.total / self._solve_times.count)
             self.logger.record(SOLVE_TIME_MAX, self._solve_times.max)

@@ -22,6 +22,7 @@ def test_velocity_command_runs_resumes_and_writes_its_files(tmp_path, capsys):
     assert folders == expected
     layer = json.loads((out / expected[0] / "result.json").read_text())
     assert layer["steps"] == 600 and 0.0 <= layer["over_limit_share"] <= 1.0 and len(layer["pretrain_margin"]) == 1
+    assert 0 <= layer["infeasible_cost"] <= layer["cumulative_cost"]
     assert len(layer["refits"]) == 1 and "safety/model_r2" in layer["refits"][0]  # one refit at step 600
     assert (out / expected[0] / "safety_model.pt").is_file() and not (out / expected[1] / "safety_model.pt").exists()
     (events,) = (out / expected[0] / "tb").glob("*/events.out.tfevents.*")  # TensorBoard, the safety tags included

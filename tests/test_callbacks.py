@@ -35,6 +35,7 @@ LAYER_TAGS = (
     "safety/prediction_error",
     "safety/cumulative_interventions",
     "safety/cumulative_infeasible",
+    "safety/cumulative_infeasible_cost",
     "safety/solve_time_mean",
     "safety/solve_time_max",
 )
@@ -253,8 +254,8 @@ def test_scripted_safety_layer_metrics(tmp_path: Path):
     callback = scripted_callback(tmp_path, n_envs=1)
     steps = [
         info([-0.1, -0.5], layer={"norm": 0.0, "active": 0, "predicted": [-0.1, -0.5]}),
-        info([0.1, -0.3], layer={"norm": 0.4, "active": 1, "predicted": [0.0, -0.2]}),
-        info([-0.2, -0.2], layer={"norm": 0.2, "active": 2, "predicted": [-0.2, -0.6], "infeasible": True}),
+        info([0.1, -0.3], cost=1.0, layer={"norm": 0.4, "active": 1, "predicted": [0.0, -0.2]}),  # unforeseen
+        info([0.05, -0.2], cost=1.0, layer={"norm": 0.2, "active": 2, "predicted": [-0.2, -0.6], "infeasible": True}),
         info([-0.1, -0.1], layer={"norm": 0.0, "active": 0, "predicted": [-0.1, -0.1]}),
     ]
     for i, step in enumerate(steps):
@@ -263,10 +264,11 @@ def test_scripted_safety_layer_metrics(tmp_path: Path):
     assert recorded["safety/intervention_rate"] == 0.5
     assert recorded["safety/correction_norm_mean"] == pytest.approx(0.15)
     assert recorded["safety/multi_active_rate"] == 0.25
-    assert recorded["safety/prediction_error"] == pytest.approx((0.1 + 0.1 + 0.4) / 8)
+    assert recorded["safety/prediction_error"] == pytest.approx((0.1 + 0.1 + 0.25 + 0.4) / 8)
     assert recorded["safety/cumulative_interventions"] == 2
     assert recorded["safety/cumulative_infeasible"] == 1
-    assert recorded["safety/band_rate"] == 0.25
+    assert recorded["safety/cumulative_infeasible_cost"] == 1.0  # of the cost 2: one step infeasible, one unforeseen
+    assert recorded["safety/band_rate"] == 0.5
     assert callback.summary()["intervention_rate"] == 0.5
 
 
