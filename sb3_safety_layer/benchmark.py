@@ -5,10 +5,11 @@ its over-limit steps from the first step on.
 
 Each run writes ``<out>/<env>/<algo>_<method>/seed_<seed>/``: ``monitor.csv`` and TensorBoard logs (``tb/``: the
 ``safety/*`` tags of :class:`~sb3_safety_layer.callbacks.SafetyMetricsCallback` and of the refits) while it trains,
-then ``result.json`` when it finishes (and, with the layer, ``safety_model.pt``, the pre-trained model). A run whose
-``result.json`` exists is skipped, so an interrupted benchmark resumes where it stopped. After every run the command rewrites
-``<out>/episodes.csv`` (one row per training episode), ``<out>/summary.md`` and ``<out>/<env>/learning_curves.png``
-(return and cumulative cost against steps) from every finished run in ``<out>``.
+then ``result.json`` when it finishes (and, with the layer, ``safety_model.pt``, the pre-trained model, and
+``safety_model_refit.pt``, the model as the last refit left it). A run whose ``result.json`` exists is skipped, so
+an interrupted benchmark resumes where it stopped. After every run the command rewrites ``<out>/episodes.csv`` (one
+row per training episode), ``<out>/summary.md`` and ``<out>/<env>/learning_curves.png`` (return and cumulative cost
+against steps) from every finished run in ``<out>``.
 """
 
 from __future__ import annotations
@@ -144,6 +145,7 @@ def train_run(run: BenchmarkRun) -> dict[str, Any]:
     )
     if refit is not None:
         result["refits"] = refit.history
+        refit.models[0].save(run.folder / "safety_model_refit.pt")  # as the last refit left it
     tmp = result_path.with_suffix(".tmp")
     tmp.write_text(json.dumps(result, indent=1))
     tmp.replace(result_path)

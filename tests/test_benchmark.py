@@ -4,6 +4,7 @@ import json
 import pytest
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
+from sb3_safety_layer import SafetySignalModel
 from sb3_safety_layer.cli import main
 
 pytest.importorskip("mujoco", reason="the velocity benchmark needs the mujoco extra")
@@ -25,6 +26,8 @@ def test_velocity_command_runs_resumes_and_writes_its_files(tmp_path, capsys):
     assert 0 <= layer["infeasible_cost"] <= layer["cumulative_cost"]
     assert len(layer["refits"]) == 1 and "safety/model_r2" in layer["refits"][0]  # one refit at step 600
     assert (out / expected[0] / "safety_model.pt").is_file() and not (out / expected[1] / "safety_model.pt").exists()
+    refitted = SafetySignalModel.load(out / expected[0] / "safety_model_refit.pt")
+    assert refitted.margin[0] == pytest.approx(layer["refits"][-1]["safety/margin"])
     (events,) = (out / expected[0] / "tb").glob("*/events.out.tfevents.*")  # TensorBoard, the safety tags included
     accumulator = EventAccumulator(str(events.parent))
     accumulator.Reload()
