@@ -12,6 +12,7 @@ from gymnasium import spaces
 
 from sb3_safety_layer.envs.core import RANDOM_START
 from sb3_safety_layer.info_keys import CONSTRAINT_VALUES
+from sb3_safety_layer.projection import all_finite
 
 
 @dataclass(frozen=True)
@@ -90,7 +91,7 @@ def constraint_values(info: dict[str, Any], where: str = "info") -> np.ndarray:
             f"its constraint values c_i(s) (<= 0 is safe) in every info dict, as the envs of this package do"
         ) from None
     values = np.asarray(values, dtype=np.float64).reshape(-1)
-    if not np.all(np.isfinite(values)):
+    if not all_finite(values):
         raise ValueError(f"{where}['{CONSTRAINT_VALUES}'] is not finite: {values}")
     return values
 

@@ -152,16 +152,18 @@ class SafetySignalModel(nn.Module):
         single = obs.ndim <= 1
         if (obs.size if single else obs.shape[-1]) != self.obs_dim:
             raise ValueError(f"expected observations of size {self.obs_dim}, got shape {obs.shape}")
-        x = obs.reshape(-1, self.obs_dim)
-        layers = self._numpy_parameters()
-        for i in range(0, len(layers), 2):
-            x = x @ layers[i] + layers[i + 1]  # (B, in) @ (H * K, in, out) -> (H * K, B, out)
-            if i + 2 < len(layers):
-                x = np.maximum(x, 0.0) if self.activation == "relu" else self._numpy_activation(x)
-        out = np.swapaxes(x, 0, 1)  # (B, H * K, out)
+        lead = () if single else (len(obs.reshape(-1, self.obs_dim)),)
+        first, bias, *rest = self._numpy_parameters()
+        x = obs.reshape(*lead, self.obs_dim) @ first  # all H * K networks' first layer in one product
+        x += bias
+        x = x.reshape(*lead, self.num_outputs, 1, -1)
+        for i in range(0, len(rest), 2):
+            x = np.maximum(x, 0.0, out=x) if self.activation == "relu" else self._numpy_activation(x)
+            x = x @ rest[i]  # (..., H * K, 1, in) @ (H * K, in, out)
+            x += rest[i + 1]
+        out = x.reshape(*lead, self.num_outputs, -1)
         g = out[..., : self.action_dim]
-        h = out[..., self.action_dim] if self.drift else np.zeros(out.shape[:2])
-        return (g[0], h[0]) if single else (g, h)
+        return g, (out[..., self.action_dim] if self.drift else np.zeros(out.shape[:-1]))
 
     def tile(self, constraints: np.ndarray) -> np.ndarray:
         """
@@ -176,7 +178,8 @@ class SafetySignalModel(nn.Module):
     def _numpy_parameters(self) -> list[np.ndarray]:
         """
         :return: the float64 weights and biases of each layer, the standardisation folded into the first layer
-            (``W / std``, ``b - (mean / std) W``) and the output scale into the last; cached until the weights change
+            (``W / std``, ``b - (mean / std) W``) and the output scale into the last, the first layer of the H * K
+            networks concatenated; cached until the weights change
         """
         if self._numpy_params is None:
             with th.no_grad():
@@ -186,6 +189,9 @@ class SafetySignalModel(nn.Module):
                 params[0] = params[0] * inv_std[None, :, None]
                 scale = self.delta_scale.double()[:, None, None]
                 params[-2], params[-1] = params[-2] * scale, params[-1] * scale
+                # the first layers of all networks side by side: (in, H * K * out) and (H * K * out,)
+                params[0] = params[0].permute(1, 0, 2).reshape(self.obs_dim, -1)
+                params[1] = params[1].reshape(-1)
                 self._numpy_params = [t.numpy().copy() for t in params]
         return self._numpy_params
 

@@ -15,6 +15,7 @@ same dtype and device). They compute in numpy float64 and are **not differentiab
 """
 
 import math
+import threading
 from functools import lru_cache
 from typing import NamedTuple
 
@@ -32,6 +33,7 @@ _OPTIMAL = 1
 _ITER_LIMIT = 1000
 # Up to this many values, the input checks run on Python floats (cheaper than numpy's reductions on tiny arrays).
 _SMALL = 16
+_FLOAT64 = np.dtype(np.float64)
 
 
 class Correction(NamedTuple):
@@ -59,6 +61,13 @@ class _Batch(NamedTuple):
     low: np.ndarray | None  # (d,) or (B, d)
     high: np.ndarray | None  # (d,) or (B, d)
     lead: tuple[int, ...]
+
+
+class _Box(NamedTuple):
+    """One sample's action bounds, -inf / +inf where unbounded."""
+
+    low: np.ndarray  # (d,)
+    high: np.ndarray  # (d,)
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -139,12 +148,36 @@ def _check_bounds(low: np.ndarray | None, high: np.ndarray | None) -> None:
     :param low: the lower bound or None
     :param high: the upper bound or None
     """
+    if _valid_small_box(low, high):
+        return
     if low is not None and not (low < np.inf).all():
         raise ValueError("low must be finite or -inf, got NaN or +inf values")
     if high is not None and not (high > -np.inf).all():
         raise ValueError("high must be finite or +inf, got NaN or -inf values")
     if low is not None and high is not None and not (low <= high).all():
         raise ValueError("expected low <= high, got low > high for some entries")
+
+
+def _valid_small_box(low: np.ndarray | None, high: np.ndarray | None) -> bool:
+    """
+    :return: True if the bounds are small, of one shape, and valid (checked on Python floats, cheaper than numpy's
+        reductions on tiny arrays); False if they are not, or not checked here
+    """
+    if low is None or high is None or low.shape != high.shape or low.size > _SMALL:
+        return False
+    return all(
+        -math.inf <= lo <= hi <= math.inf and lo < math.inf and hi > -math.inf
+        for lo, hi in zip(low.ravel().tolist(), high.ravel().tolist(), strict=True)
+    )
+
+
+def all_finite(x: np.ndarray) -> bool:
+    """
+    :param x: an array
+    :return: whether every entry is finite (for small arrays from a sum of Python floats: cheaper than numpy's reductions)
+    """
+    total = sum(x.ravel().tolist()) if x.size <= _SMALL else x.sum()
+    return math.isfinite(total) or bool(np.isfinite(x).all())  # a sum of finite values may overflow
 
 
 def _flatten(action: ArrayLike, c: ArrayLike, g: ArrayLike, low: ArrayLike | None, high: ArrayLike | None) -> _Batch:
@@ -186,18 +219,25 @@ def _flat_bound(bound: np.ndarray | None, lead: tuple[int, ...], d: int) -> np.n
     return np.broadcast_to(bound, (*lead, d)).reshape(-1, d)
 
 
-def _validate(batch: _Batch) -> None:
+def _validate(
+    mu: np.ndarray, c: np.ndarray, g: np.ndarray, values: np.ndarray, low: np.ndarray | None, high: np.ndarray | None
+) -> None:
     """
     Raise ``ValueError`` for NaN or inf in action, c or g (they make some ``c + g mu`` non-finite), for values
     that overflow float64, and for an invalid box.
 
-    :param batch: the inputs
+    :param mu: the action(s)
+    :param c: the constraint values
+    :param g: the constraint gradients
+    :param values: ``c + g mu``
+    :param low: the lower bound or None
+    :param high: the upper bound or None
     """
-    if batch.c.shape[1] == 0 or not np.isfinite(batch.values).all():
-        _check_finite({"action": batch.mu, "c": batch.c, "g": batch.g})
-        if not np.isfinite(batch.values).all():
+    if c.shape[-1] == 0 or not all_finite(values):
+        _check_finite({"action": mu, "c": c, "g": g})
+        if not all_finite(values):
             raise ValueError("inputs too large: c + g action overflows float64")
-    _check_bounds(batch.low, batch.high)
+    _check_bounds(low, high)
 
 
 def is_feasible(values: np.ndarray, action: np.ndarray, low: np.ndarray | None = None, high: np.ndarray | None = None) -> bool:
@@ -214,11 +254,14 @@ def is_feasible(values: np.ndarray, action: np.ndarray, low: np.ndarray | None =
     if values.size == 0:
         return False
     if values.size <= _SMALL and action.size <= _SMALL and (low is None or low.ndim == 1) and (high is None or high.ndim == 1):
-        if not all(-math.inf < v <= 0.0 for v in values.ravel().tolist()):
+        vs = values.ravel().tolist()
+        if not (max(vs) <= 0.0 and math.isfinite(sum(vs))):  # the sum catches NaN and -inf
             return False
         d = action.shape[-1]
         lows = (-math.inf,) * d if low is None else low.tolist()
         highs = (math.inf,) * d if high is None else high.tolist()
+        if action.ndim == 1:
+            return all(lo <= x <= hi for lo, x, hi in zip(lows, action.tolist(), highs, strict=True))
         return all(lo <= x <= hi for row in action.reshape(-1, d).tolist() for lo, x, hi in zip(lows, row, highs, strict=True))
     if not (values.max() <= 0 and values.min() > -np.inf):
         return False
@@ -258,7 +301,7 @@ def _check_result(action: np.ndarray, multipliers: np.ndarray) -> None:
     :param action: the corrected action
     :param multipliers: the multipliers
     """
-    if not (np.isfinite(action).all() and np.isfinite(multipliers).all()):
+    if not (all_finite(action) and all_finite(multipliers)):
         raise ValueError("inputs too large: the correction overflows float64")
 
 
@@ -308,7 +351,7 @@ def dalal_correction(action: ArrayLike, c: ArrayLike, g: ArrayLike, eps: float =
     if not eps >= 0:
         raise ValueError(f"eps must be >= 0, got {eps}")
     batch = _flatten(action, c, g, None, None)
-    _validate(batch)
+    _validate(batch.mu, batch.c, batch.g, batch.values, None, None)
     out, multipliers, infeasible = _dalal_flat(batch, eps)
     _check_result(out, multipliers)
     return _wrap(action, batch, out, multipliers, infeasible)
@@ -319,65 +362,119 @@ def dalal_correction(action: ArrayLike, c: ArrayLike, g: ArrayLike, eps: float =
 # ---------------------------------------------------------------------------------------------------------
 
 
+class _Workspaces(threading.local):
+    """daqp workspaces (``daqp.Model``) by problem size (d, K), one set per thread, so a solve allocates nothing."""
+
+    def __init__(self) -> None:
+        self.models: dict[tuple[int, int], daqp.Model] = {}
+
+
+_WORKSPACES = _Workspaces()
+# Problem sizes kept per thread (a workspace of d = 17, K = 80 holds ~0.1 MB).
+_MAX_WORKSPACES = 16
+
+
+def _workspace(d: int, k: int) -> daqp.Model:
+    """
+    :param d: the number of variables
+    :param k: the number of linear rows
+    :return: this thread's daqp workspace for QPs ``min ½‖a‖² + fᵀa`` of this size
+    """
+    models = _WORKSPACES.models
+    model = models.get((d, k))
+    if model is None:
+        if len(models) >= _MAX_WORKSPACES:
+            del models[next(iter(models))]
+        model = daqp.Model()
+        model.setup(np.eye(d), np.zeros(d), np.zeros((k, d)), np.full(d + k, np.inf), np.full(d + k, -np.inf))
+        model.settings = {"iter_limit": _ITER_LIMIT}
+        models[d, k] = model
+    return model
+
+
+@lru_cache(maxsize=64)
+def _inequalities(m: int) -> np.ndarray:
+    """:return: daqp's constraint types of m plain inequalities, zeros (cached; daqp copies it)"""
+    return np.zeros(m, dtype=np.intc)
+
+
+@lru_cache(maxsize=64)
+def _no_lower(k: int) -> np.ndarray:
+    """:return: the lower bounds of k linear rows, -inf (cached; daqp does not write to it)"""
+    return np.full(k, -np.inf)
+
+
+def _nearest(
+    mu: np.ndarray, g: np.ndarray, b: np.ndarray, low: np.ndarray, high: np.ndarray, tol: float
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """
+    The QP ``min ½‖a - mu‖²  s.t.  g a <= b,  low <= a <= high`` on this thread's workspace (daqp scales each row
+    to unit norm, and its feasibility tolerance applies to the scaled rows).
+
+    :param mu: the point to project (d,)
+    :param g: the rows (K, d)
+    :param b: their right-hand sides (K,)
+    :param low: the lower bound (d,), -inf where unbounded
+    :param high: the upper bound (d,), +inf where unbounded
+    :param tol: the absolute feasibility tolerance of the unit rows
+    :return: the minimiser and the duals of the rows (K,), or None when daqp reports no optimum (infeasible,
+        or its iteration cap)
+    """
+    (k, d), model = g.shape, _workspace(*g.shape[::-1])
+    model.settings = {"primal_tol": tol}
+    if not g.flags.writeable:  # daqp takes writable buffers only (it does not write to them)
+        g = g.copy()
+    upper, lower = np.concatenate((high, b)), np.concatenate((low, _no_lower(k)))
+    # sense: every row a plain inequality. Without it, daqp 0.11 keeps the previous solve's active-set flags,
+    # and 68 of 30 000 random problems (d <= 3, K <= 6) came back wrong.
+    if model.update(f=-mu, A=g, bupper=upper, blower=lower, sense=_inequalities(d + k)) < 0:
+        return None
+    x, _, flag, info = model.solve()
+    return (x, info["lam"][d:]) if flag == _OPTIMAL else None
+
+
 class _Rows(NamedTuple):
     """
-    One sample's problem for daqp: unit rows ``n a <= b`` and the box ``low <= a <= high``. A constraint with
-    ``g_iᵀg_i <= eps`` cannot be corrected: its row is zero with ``b = +inf``, so it never acts.
+    One sample's problem on unit rows ``n a <= b`` and the box ``low <= a <= high`` (the infeasible case measures
+    violations on them). A constraint with ``g_iᵀg_i <= eps`` cannot be corrected: its row is zero with
+    ``b = +inf``, so it never acts.
     """
 
     mu: np.ndarray  # (d,)
     n: np.ndarray  # (K, d)
-    upper: np.ndarray  # (d + K,): high, then b
-    lower: np.ndarray  # (d + K,): low, then -inf
+    b: np.ndarray  # (K,)
+    low: np.ndarray  # (d,)
+    high: np.ndarray  # (d,)
     inv_norm: np.ndarray  # (K,), 1 / ‖g_i‖, 0 for the rows that cannot act
     tol: float  # absolute feasibility tolerance on the unit rows
     lost: bool  # some row that cannot act is violated at mu
 
-    @property
-    def b(self) -> np.ndarray:
-        """The right-hand sides of the rows (K,)."""
-        return self.upper[len(self.mu) :]
+    def nearest(self, relax: float = 0.0) -> tuple[np.ndarray, np.ndarray] | None:
+        """
+        :param relax: added to every row's right-hand side
+        :return: the box point nearest to mu on the relaxed rows and their duals, or None if there is none
+        """
+        return _nearest(self.mu, self.n, self.b + relax, self.low, self.high, self.tol)
 
 
-@lru_cache(maxsize=64)
-def _hessian(d: int, lp: bool = False) -> np.ndarray:
+def _unit_rows(mu: np.ndarray, c: np.ndarray, g: np.ndarray, values: np.ndarray, box: _Box, eps: float, tol: float) -> _Rows:
     """
-    :param d: the number of variables
-    :param lp: a zero Hessian (an LP, which daqp solves by proximal-point iterations) instead of the identity
-    :return: the cached Hessian (daqp needs a writable buffer; it does not write to it)
+    :param mu: the sample's action (d,)
+    :param c: its constraint values (K,)
+    :param g: its gradients (K, d)
+    :param values: ``c + g mu`` (K,)
+    :param box: its bounds, -inf / +inf where unbounded
+    :param eps: the degeneracy threshold on ``g_iᵀg_i``
+    :param tol: the relative feasibility tolerance
+    :return: the sample's unit rows and its absolute tolerance ``tol · s`` (see :func:`qp_correction`)
     """
-    return np.zeros((d, d)) if lp else np.eye(d)
-
-
-def _daqp(
-    hessian: np.ndarray, f: np.ndarray, n: np.ndarray, upper: np.ndarray, lower: np.ndarray, tol: float
-) -> tuple[np.ndarray, np.ndarray] | None:
-    """
-    One call of ``daqp.solve``: ``min ½ xᵀHx + fᵀx  s.t.  lower <= (x, n x) <= upper`` (the first entries of the
-    bounds are simple bounds on x).
-
-    :return: the solution and the duals of all bounds (simple bounds first; > 0 at an upper bound), or None
-        when daqp reports no optimum (primal infeasible, or its iteration cap)
-    """
-    x, _, flag, info = daqp.solve(hessian, f, n, upper, lower, primal_tol=tol, iter_limit=_ITER_LIMIT)
-    return (x, info["lam"]) if flag == _OPTIMAL else None
-
-
-def _nearest_point(rows: _Rows, relax: float = 0.0) -> tuple[np.ndarray, np.ndarray] | None:
-    """
-    The QP ``min ½‖a - mu‖²  s.t.  n a <= b + relax,  low <= a <= high``.
-
-    :param rows: the problem
-    :param relax: added to every row's right-hand side
-    :return: the minimiser and the duals of the rows (K,), or None if infeasible
-    """
-    d = len(rows.mu)
-    upper = rows.upper
-    if relax:
-        upper = upper.copy()
-        upper[d:] += relax
-    result = _daqp(_hessian(d), -rows.mu, rows.n, upper, rows.lower, rows.tol)
-    return None if result is None else (result[0], result[1][d:])
+    sq_norm = (g * g).sum(axis=1)
+    usable = sq_norm > eps
+    inv_norm = np.zeros(sq_norm.shape)
+    np.divide(1.0, np.sqrt(sq_norm), out=inv_norm, where=usable)
+    b = np.where(usable, -c * inv_norm, np.inf)
+    scale = 1.0 + max(np.abs(b[usable]).max(initial=0.0), np.abs(mu).max())
+    return _Rows(mu, g * inv_norm[:, None], b, box.low, box.high, inv_norm, tol * scale, bool((values[~usable] > 0).any()))
 
 
 def _least_violation(rows: _Rows) -> tuple[float, np.ndarray]:
@@ -388,101 +485,113 @@ def _least_violation(rows: _Rows) -> tuple[float, np.ndarray]:
     :param rows: the problem (infeasible: t* > 0)
     :return: t* and a box point attaining it; if daqp fails, the box-clipped mu and its largest violation
     """
-    d, k = rows.n.shape[1], rows.n.shape[0]
-    f = np.zeros(d + 1)
+    (k, d), f = rows.n.shape, np.zeros(len(rows.mu) + 1)
     f[d] = 1.0
     n = np.concatenate([rows.n, -np.ones((k, 1))], axis=1)
-    upper = np.concatenate([rows.upper[:d], [np.inf], rows.b])
-    lower = np.concatenate([rows.lower[:d], [-np.inf], rows.lower[d:]])
-    result = _daqp(_hessian(d + 1, lp=True), f, n, upper, lower, rows.tol)
-    point = _clip(rows.mu if result is None else result[0][:d], rows.lower[:d], rows.upper[:d])
+    upper = np.concatenate([rows.high, [np.inf], rows.b])
+    lower = np.concatenate([rows.low, [-np.inf], _no_lower(k)])
+    result = _daqp(np.zeros((d + 1, d + 1)), f, n, upper, lower, rows.tol)
+    point = _clip(rows.mu if result is None else result[0][:d], rows.low, rows.high)
     return float((rows.n @ point - rows.b).max()), point
 
 
-@lru_cache(maxsize=64)
-def _soft_hessian(d: int, k: int) -> np.ndarray:
-    """:return: the cached Hessian of the soft problem in (a, s): the identity on a, zero on the slacks"""
-    hessian = np.zeros((d + k, d + k))
-    hessian[:d, :d] = np.eye(d)
-    return hessian
+def _daqp(
+    hessian: np.ndarray, f: np.ndarray, n: np.ndarray, upper: np.ndarray, lower: np.ndarray, tol: float
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """
+    One call of ``daqp.solve``: ``min ½ xᵀHx + fᵀx  s.t.  lower <= (x, n x) <= upper`` (the first entries of the
+    bounds are simple bounds on x); a zero curvature is treated by daqp's proximal-point iterations.
+
+    :return: the solution and the duals of all bounds (simple bounds first; > 0 at an upper bound), or None
+        when daqp reports no optimum (primal infeasible, or its iteration cap)
+    """
+    x, _, flag, info = daqp.solve(hessian, f, n, upper, lower, primal_tol=tol, iter_limit=_ITER_LIMIT)
+    return (x, info["lam"]) if flag == _OPTIMAL else None
 
 
 def _soft_point(rows: _Rows, weight: float) -> tuple[np.ndarray, np.ndarray]:
     """
     The L1-penalised QP ``min ½‖a - mu‖² + weight Σ_i s_i  s.t.  n a - s <= b,  s >= 0,  low <= a <= high``,
-    always feasible; daqp treats the zero curvature of the slacks by proximal-point iterations.
+    always feasible.
 
     :param rows: the problem
     :param weight: the price of one unit of normalised violation
     :return: the minimiser and the duals of the rows (K,), at most ``weight``
     """
     (k, d), no_slack = rows.n.shape, np.zeros(len(rows.b))
+    hessian = np.zeros((d + k, d + k))
+    hessian[:d, :d] = np.eye(d)
     f = np.concatenate([-rows.mu, np.full(k, weight)])
     n = np.concatenate([rows.n, -np.eye(k)], axis=1)
-    upper = np.concatenate([rows.upper[:d], np.full(k, np.inf), rows.b])
-    lower = np.concatenate([rows.lower[:d], no_slack, rows.lower[d:]])
-    result = _daqp(_soft_hessian(d, k), f, n, upper, lower, rows.tol)
+    upper = np.concatenate([rows.high, np.full(k, np.inf), rows.b])
+    lower = np.concatenate([rows.low, no_slack, _no_lower(k)])
+    result = _daqp(hessian, f, n, upper, lower, rows.tol)
     if result is None:  # not expected: the problem is feasible by construction
-        return _clip(rows.mu, rows.lower[:d], rows.upper[:d]), no_slack
+        return _clip(rows.mu, rows.low, rows.high), no_slack
     return result[0][:d], result[1][d + k :]
 
 
-def _solve_sample(rows: _Rows, soft_weight: float | None = None) -> tuple[np.ndarray, np.ndarray, bool]:
+def _relaxed_point(rows: _Rows, soft_weight: float | None) -> tuple[np.ndarray, np.ndarray, bool]:
     """
-    The exact QP of one sample (one daqp call). When it is infeasible: with ``soft_weight``, the L1-penalised
-    QP of :func:`_soft_point`; else the box point nearest to mu among the minimisers of the largest normalised
-    violation: two more daqp calls, the LP of :func:`_least_violation` and the QP with every row relaxed by
-    its optimum t*.
+    The answer when the rows and the box have no common point: with ``soft_weight``, the L1-penalised QP of
+    :func:`_soft_point`; else the box point nearest to mu among the minimisers of the largest normalised
+    violation: two daqp calls, the LP of :func:`_least_violation` and the QP with every row relaxed by its
+    optimum t*.
 
     :param rows: the problem
     :param soft_weight: the weight of the L1 penalty, or None
-    :return: the action (d,), the duals of the unit rows (K,), whether the problem is infeasible
+    :return: the action (d,), the duals of the unit rows (K,), whether no point satisfies every row
     """
-    solved = _nearest_point(rows)
-    if solved is not None:
-        return solved[0], solved[1], False
     if soft_weight is not None:
         return (*_soft_point(rows, soft_weight), True)
     t_star, point = _least_violation(rows)
-    relaxed = _nearest_point(rows, relax=max(t_star, 0.0))
+    relaxed = rows.nearest(relax=max(t_star, 0.0))
     if relaxed is None:  # rounding: t* meets daqp's tolerance in the LP, not in the QP
-        relaxed = _nearest_point(rows, relax=max(t_star, 0.0) + rows.tol)
+        relaxed = rows.nearest(relax=max(t_star, 0.0) + rows.tol)
     if relaxed is None:
         return point, np.zeros(len(rows.n)), True
     return relaxed[0], relaxed[1], t_star > rows.tol
 
 
-@lru_cache(maxsize=64)
-def _no_lower(k: int) -> np.ndarray:
-    """:return: the lower bounds of k linear rows, -inf (cached; daqp does not write to it)"""
-    return np.full(k, -np.inf)
-
-
-def _sample_rows(batch: _Batch, i: int, low: np.ndarray, high: np.ndarray, eps: float, tol: float) -> _Rows:
+def _correct_sample(
+    mu: np.ndarray,
+    c: np.ndarray,
+    g: np.ndarray,
+    values: np.ndarray,
+    box: _Box,
+    eps: float,
+    tol: float,
+    soft_weight: float | None,
+) -> tuple[np.ndarray, np.ndarray, bool]:
     """
-    :param batch: the inputs
-    :param i: the sample
-    :param low: its lower bound (d,), -inf where unbounded
-    :param high: its upper bound (d,), +inf where unbounded
+    The exact QP of one sample: one daqp call on the rows as they are (daqp scales them to unit norm itself);
+    when it has no solution, or some row cannot act, the unit rows of :func:`_unit_rows` and
+    :func:`_relaxed_point`.
+
+    :param mu: the action (d,)
+    :param c: the constraint values (K,)
+    :param g: the gradients (K, d)
+    :param values: ``c + g mu`` (K,)
+    :param box: the bounds (d,), -inf / +inf where unbounded
     :param eps: the degeneracy threshold on ``g_iᵀg_i``
     :param tol: the relative feasibility tolerance
-    :return: the sample's unit rows and its absolute tolerance ``tol · s`` (see :func:`qp_correction`)
+    :param soft_weight: the weight of the L1 penalty of the infeasible case, or None
+    :return: the action (d,), the multipliers (K,), whether the problem is infeasible
     """
-    mu, c, g = batch.mu[i], batch.c[i], batch.g[i]
-    sq_norm = (g * g).sum(axis=1)
-    if sq_norm.min() > eps:
-        inv_norm = 1.0 / np.sqrt(sq_norm)
-        b = -c * inv_norm
-        magnitude, lost = np.abs(b).max(), False
+    sq_norm = (g * g).sum(axis=1).tolist()
+    if min(sq_norm) > eps:
+        # tol · s with a lower bound of s (see qp_correction): max_i |c_i| / ‖g_i‖ >= ‖c‖_∞ / max_i ‖g_i‖
+        scale = 1.0 + max(max(map(abs, mu.tolist())), max(map(abs, c.tolist())) / math.sqrt(max(sq_norm)))
+        solved = _nearest(mu, g, -c, box.low, box.high, tol * scale)
+        if solved is not None:
+            return solved[0], np.maximum(solved[1], 0.0), False
+        rows = _unit_rows(mu, c, g, values, box, eps, tol)
+        x, duals, infeasible = _relaxed_point(rows, soft_weight)
     else:
-        usable = sq_norm > eps
-        inv_norm = np.zeros(sq_norm.shape)
-        np.divide(1.0, np.sqrt(sq_norm), out=inv_norm, where=usable)
-        b = np.where(usable, -c * inv_norm, np.inf)
-        magnitude, lost = np.abs(b[usable]).max(initial=0.0), bool((batch.values[i][~usable] > 0).any())
-    scale = 1.0 + max(magnitude, np.abs(mu).max())
-    upper, lower = np.concatenate((high, b)), np.concatenate((low, _no_lower(len(b))))
-    return _Rows(mu, g * inv_norm[:, None], upper, lower, inv_norm, tol * scale, lost)
+        rows = _unit_rows(mu, c, g, values, box, eps, tol)
+        solved = rows.nearest()
+        x, duals, infeasible = (*solved, False) if solved is not None else _relaxed_point(rows, soft_weight)
+    return x, np.maximum(duals, 0.0) * rows.inv_norm, infeasible or rows.lost
 
 
 def _qp_flat(batch: _Batch, eps: float, tol: float, soft_weight: float | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -503,15 +612,13 @@ def _qp_flat(batch: _Batch, eps: float, tol: float, soft_weight: float | None) -
         return _clip(action, low, high), multipliers, infeasible
     low = np.full(d, -np.inf) if low is None else low
     high = np.full(d, np.inf) if high is None else high
-    todo = (
-        [0]
-        if size == 1
-        else np.flatnonzero((values > 0).any(axis=1) | (mu < low).any(axis=1) | (mu > high).any(axis=1)).tolist()
-    )
+    todo = np.flatnonzero((values > 0).any(axis=1) | (mu < low).any(axis=1) | (mu > high).any(axis=1)).tolist()
+    shared = _Box(low, high) if low.ndim == high.ndim == 1 else None
     for i in todo:
-        rows = _sample_rows(batch, i, low if low.ndim == 1 else low[i], high if high.ndim == 1 else high[i], eps, tol)
-        x, duals, no_point = _solve_sample(rows, soft_weight)
-        action[i], multipliers[i], infeasible[i] = x, np.maximum(duals, 0.0) * rows.inv_norm, no_point or rows.lost
+        box = shared or _Box(low if low.ndim == 1 else low[i], high if high.ndim == 1 else high[i])
+        action[i], multipliers[i], infeasible[i] = _correct_sample(
+            mu[i], batch.c[i], batch.g[i], values[i], box, eps, tol, soft_weight
+        )
     return _clip(action, low, high), multipliers, infeasible
 
 
@@ -524,6 +631,51 @@ def _clip(x: np.ndarray, low: np.ndarray | None, high: np.ndarray | None) -> np.
     """
     x = x if low is None else np.maximum(x, low)
     return x if high is None else np.minimum(x, high)
+
+
+def _is_single(action: object, c: object, g: object, low: object, high: object) -> bool:
+    """
+    :return: whether the inputs are one sample of float64 numpy arrays, ``action`` (d,), ``c`` (K,), ``g`` (K, d)
+        with d, K >= 1 and each bound None or (d,): the layer's call, which :func:`_qp_single` serves without
+        flattening
+    """
+    if not (type(action) is np.ndarray and type(c) is np.ndarray and type(g) is np.ndarray):
+        return False
+    if not (action.dtype is c.dtype is g.dtype is _FLOAT64 and g.shape == (*c.shape, *action.shape) and g.size):
+        return False
+    for bound in (low, high):
+        if bound is not None and not (type(bound) is np.ndarray and bound.dtype is _FLOAT64 and bound.shape == action.shape):
+            return False
+    return True
+
+
+@lru_cache(maxsize=64)
+def _unbounded(d: int, sign: float) -> np.ndarray:
+    """:return: the bound of d unbounded variables, ``sign · inf`` (cached; daqp does not write to it)"""
+    return np.full(d, sign * np.inf)
+
+
+def _qp_single(
+    mu: np.ndarray,
+    c: np.ndarray,
+    g: np.ndarray,
+    low: np.ndarray | None,
+    high: np.ndarray | None,
+    eps: float,
+    tol: float,
+    soft_weight: float | None,
+) -> Correction:
+    """:func:`qp_correction` of one sample checked by :func:`_is_single` (the same steps, without the batch)."""
+    values = c + g @ mu
+    if is_feasible(values, mu, low, high):
+        return Correction(mu.copy(), np.zeros(len(c)), np.array(False))
+    _validate(mu, c, g, values, low, high)
+    d = len(mu)
+    box = _Box(_unbounded(d, -1.0) if low is None else low, _unbounded(d, 1.0) if high is None else high)
+    action, multipliers, infeasible = _correct_sample(mu, c, g, values, box, eps, tol, soft_weight)
+    action = _clip(action, low, high)
+    _check_result(action, multipliers)
+    return Correction(action, multipliers, np.array(infeasible))
 
 
 def qp_correction(
@@ -573,10 +725,12 @@ def qp_correction(
         raise ValueError(f"expected eps >= 0 and tol >= 0, got eps={eps}, tol={tol}")
     if soft_weight is not None and not soft_weight > 0:
         raise ValueError(f"soft_weight must be None or > 0, got {soft_weight}")
+    if _is_single(action, c, g, low, high):
+        return _qp_single(action, c, g, low, high, eps, tol, soft_weight)  # type: ignore[arg-type]  # checked
     batch = _flatten(action, c, g, low, high)
     if is_feasible(batch.values, batch.mu, batch.low, batch.high):
         return _wrap(action, batch, batch.mu.copy(), np.zeros(batch.values.shape), np.zeros(len(batch.mu), dtype=bool))
-    _validate(batch)
+    _validate(batch.mu, batch.c, batch.g, batch.values, batch.low, batch.high)
     out, multipliers, infeasible = _qp_flat(batch, eps, tol, soft_weight)
     _check_result(out, multipliers)
     return _wrap(action, batch, out, multipliers, infeasible)

@@ -8,7 +8,6 @@ observation; it adds its own keys to each step's ``info`` (:data:`sb3_safety_lay
 
 from __future__ import annotations
 
-import math
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -35,11 +34,9 @@ from sb3_safety_layer.info_keys import (
 )
 from sb3_safety_layer.model import SafetySignalModel
 from sb3_safety_layer.pretraining import resolve_safety_model
-from sb3_safety_layer.projection import dalal_correction, is_feasible, qp_correction
+from sb3_safety_layer.projection import all_finite, dalal_correction, is_feasible, qp_correction
 
 MODES = ("qp", "dalal")
-# The scalar entries of the layer's info keys; the others are float64 arrays.
-_SCALAR_INFO = (SAFETY_INTERVENED, SAFETY_CORRECTION_NORM, SAFETY_ACTIVE_CONSTRAINTS, SAFETY_INFEASIBLE)
 
 
 def _box(space: gym.Space) -> spaces.Box:
@@ -106,9 +103,9 @@ class SafetyLayer:
         expected = (*batch_shape, *self.action_space.shape)
         if proposed.shape != expected:
             raise ValueError(f"expected an action of shape {expected}, got {proposed.shape}")
-        if not math.isfinite(proposed.sum()) and not np.isfinite(proposed).all():  # the sum is finite in the usual case
+        if not all_finite(proposed):
             raise ValueError(f"the proposed action contains NaN or inf: {action}")
-        return proposed.reshape(*batch_shape, -1)
+        return proposed if proposed.ndim == len(batch_shape) + 1 else proposed.reshape(*batch_shape, -1)
 
     def _solve(self, proposed: np.ndarray, offset: np.ndarray, g: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """
@@ -140,42 +137,41 @@ class SafetyLayer:
         """
         g, h = self.model.predict(obs)
         margin = self.margin
-        offset = self.model.tile(constraints) + h + margin
+        offset = self.model.tile(constraints) + margin
+        if self.model.drift:
+            offset += h
         start = time.perf_counter()
-        values = offset + np.einsum("...kd,...d->...k", g, proposed)
-        if is_feasible(values, proposed, self._low, self._high):  # nothing to correct: no solver call
-            lead = values.shape[:-1]
-            executed, active, infeasible = proposed, np.zeros(lead, dtype=int), np.zeros(lead, dtype=bool)
-        else:
+        values = offset + (g @ proposed[..., None])[..., 0]
+        single = proposed.ndim == 1
+        n = 1 if single else len(proposed)
+        executed, stats = proposed, [(False, 0.0, 0, False)] * n  # (intervened, norm, active rows, infeasible)
+        if not is_feasible(values, proposed, self._low, self._high):  # else nothing to correct: no solver call
             executed, active, infeasible = self._solve(proposed, offset, g)
-            values = offset + np.einsum("...kd,...d->...k", g, executed)
+            values = offset + (g @ executed[..., None])[..., 0]
+            norm = np.sqrt(np.square(executed - proposed).sum(axis=-1))
+            columns = (np.reshape(x, n).tolist() for x in (norm > 1e-9, norm, active, infeasible))
+            stats = list(zip(*columns, strict=True))
         solve_time = time.perf_counter() - start
         k = self.model.num_constraints  # the next step's prediction: the first K outputs
         predicted = values[..., :k] - margin[:k]
-        norm = np.sqrt(np.square(executed - proposed).sum(axis=-1))
-        scalars = (norm > 1e-9, norm, active, infeasible)
         shape = (*proposed.shape[:-1], *self.action_space.shape)
-        if proposed.ndim == 1:
-            info = dict(zip(_SCALAR_INFO, (x.item() for x in scalars), strict=True))
-            info.update({ACTION_PROPOSED: proposed, ACTION_EXECUTED: executed, SAFETY_SOLVE_TIME: solve_time})
-            info[SAFETY_PREDICTED_CONSTRAINT_VALUES] = predicted
-            return executed.astype(self.action_space.dtype).reshape(shape), [info]
-        intervened, norms, counts, flags = (x.tolist() for x in scalars)
-        share = solve_time / len(proposed)
+        action = executed.astype(self.action_space.dtype)
+        share = solve_time / n
+        rows = ((proposed,), (executed,), (predicted,)) if single else (proposed, executed, predicted)
         infos = [
             {
-                ACTION_PROPOSED: proposed[i],
-                ACTION_EXECUTED: executed[i],
-                SAFETY_INTERVENED: intervened[i],
-                SAFETY_CORRECTION_NORM: norms[i],
-                SAFETY_ACTIVE_CONSTRAINTS: counts[i],
-                SAFETY_INFEASIBLE: flags[i],
-                SAFETY_PREDICTED_CONSTRAINT_VALUES: predicted[i],
+                ACTION_PROPOSED: mu,
+                ACTION_EXECUTED: a,
+                SAFETY_INTERVENED: intervened,
+                SAFETY_CORRECTION_NORM: norm_i,
+                SAFETY_ACTIVE_CONSTRAINTS: count,
+                SAFETY_INFEASIBLE: flag,
+                SAFETY_PREDICTED_CONSTRAINT_VALUES: prediction,
                 SAFETY_SOLVE_TIME: share,
             }
-            for i in range(len(proposed))
+            for mu, a, prediction, (intervened, norm_i, count, flag) in zip(*rows, stats, strict=True)
         ]
-        return executed.astype(self.action_space.dtype).reshape(shape), infos
+        return (action if action.shape == shape else action.reshape(shape)), infos
 
 
 class SafetyLayerWrapper(gym.ActionWrapper[Any, np.ndarray, np.ndarray], gym.utils.RecordConstructorArgs):
@@ -338,7 +334,7 @@ class SafetyLayerVecEnvWrapper(VecEnvWrapper):
             values = np.array([info[CONSTRAINT_VALUES] for info in infos], dtype=np.float64)
         except (KeyError, ValueError):
             values = None
-        if values is None or values.shape != self._constraints.shape or not np.isfinite(values).all():
+        if values is None or values.shape != self._constraints.shape or not all_finite(values):
             for i, info in enumerate(infos):  # find the culprit, and say which it is
                 check_constraint_count(
                     constraint_values(info, f"{where} of env {i}"), self.safety_layer.model, f"{where} of env {i}"

@@ -5,6 +5,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
+from gymnasium import spaces
 
 from sb3_safety_layer import SafetySignalModel, collect_transitions, pretrain_safety_model
 from sb3_safety_layer.save_util import read_model_file
@@ -69,6 +70,28 @@ def test_same_seed_same_weights(ball1d):
     for a, b in zip(model.state_dict().values(), again.state_dict().values(), strict=True):
         assert th.equal(a, b)
     assert not all(th.equal(a, c) for a, c in zip(model.state_dict().values(), other.state_dict().values(), strict=True))
+
+
+@pytest.mark.parametrize(
+    "net_arch, activation, drift, horizon", [((100,), "relu", True, 3), ((16, 8), "tanh", False, 1), ((), "relu", True, 2)]
+)
+def test_numpy_fast_path_equals_torch_for_any_architecture(
+    net_arch: tuple[int, ...], activation: str, drift: bool, horizon: int
+) -> None:
+    obs_space, action_space = spaces.Box(-1, 1, (5,)), spaces.Box(-1, 1, (2,))
+    model = SafetySignalModel(obs_space, action_space, 3, net_arch, drift=drift, horizon=horizon, activation=activation)
+    model.obs_mean += 0.3
+    model.delta_scale *= 2.0
+    obs = np.random.default_rng(0).uniform(-1, 1, (7, 5)).astype(np.float32)
+    with th.no_grad():
+        g_th, h_th = model(th.as_tensor(obs))
+    g_np, h_np = model.predict(obs)
+    assert g_np.shape == (7, 3 * horizon, 2) and h_np.shape == (7, 3 * horizon)
+    np.testing.assert_allclose(g_np, g_th.numpy(), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(h_np, h_th.numpy(), rtol=1e-5, atol=1e-6)
+    g_one, h_one = model.predict(obs[3])
+    np.testing.assert_allclose(g_one, g_np[3], rtol=1e-12)
+    np.testing.assert_allclose(h_one, h_np[3], rtol=1e-12)
 
 
 def test_numpy_fast_path_equals_torch(ball3d):

@@ -3,6 +3,7 @@
 from collections.abc import Callable
 from itertools import combinations
 
+import daqp
 import numpy as np
 import pytest
 import torch as th
@@ -211,8 +212,8 @@ def test_infeasible_many_rows_match_linprog(d: int, k: int, seed: int) -> None:
 
 def test_solver_runs_only_for_samples_that_need_it(monkeypatch: pytest.MonkeyPatch) -> None:
     calls = []
-    solve_sample = projection._solve_sample
-    monkeypatch.setattr(projection, "_solve_sample", lambda rows, *args: calls.append(rows) or solve_sample(rows, *args))
+    correct_sample = projection._correct_sample
+    monkeypatch.setattr(projection, "_correct_sample", lambda *args: calls.append(args) or correct_sample(*args))
     mu = np.zeros((8, 2))
     mu[[2, 5]] = 2.0  # violates a_1 <= 1
     qp_correction(mu, -np.ones((8, 1)), np.array([[1.0, 0.0]]), -3.0, 3.0)
@@ -220,7 +221,8 @@ def test_solver_runs_only_for_samples_that_need_it(monkeypatch: pytest.MonkeyPat
     mu[0, 1] = -5.0  # outside the box only
     qp_correction(mu, -np.ones((8, 1)), np.array([[1.0, 0.0]]), -3.0, 3.0)
     assert len(calls) == 5
-    assert np.array_equal(projection._hessian(2), np.eye(2))  # daqp never wrote to the cached Hessian
+    assert np.array_equal(projection._no_lower(1), [-np.inf])  # daqp never wrote to the cached arrays
+    assert not projection._inequalities(3).any()
 
 
 @PROPERTY
@@ -579,3 +581,21 @@ def test_non_finite_inputs_raise(correction: CorrectionFn, name: str, value: flo
 def test_bad_bounds_raise(low: float, high: float) -> None:
     with pytest.raises(ValueError, match=r"low|high"):
         qp_correction(np.zeros(2), -np.ones(2), np.eye(2), low, high)
+
+
+def test_reused_workspaces_answer_as_fresh_solves() -> None:
+    # The QP runs on one daqp workspace per problem size; the previous problem must not change the answer
+    # (daqp 0.11 without a reset of the constraint types answered 0.2 % of these wrongly).
+    rng = np.random.default_rng(1)
+    for _ in range(10_000):
+        d, k = int(rng.integers(1, 4)), int(rng.integers(1, 7))
+        mu, b, g = 2.0 * rng.normal(size=d), 0.5 * rng.normal(size=k), rng.normal(size=(k, d))
+        low, high = -np.ones(d), np.ones(d)
+        if rng.random() < 0.2:
+            high[rng.integers(d)] = np.inf
+        solved = projection._nearest(mu, g, b, low, high, 1e-9)
+        upper, lower = np.concatenate([high, b]), np.concatenate([low, np.full(k, -np.inf)])
+        x, _, flag, _ = daqp.solve(np.eye(d), -mu, g, upper, lower, primal_tol=1e-9)
+        assert (solved is None) == (flag != 1)
+        if solved is not None:
+            np.testing.assert_allclose(solved[0], x, atol=1e-7)
