@@ -93,6 +93,23 @@ def raw_call(p: Problem) -> Callable[[], object]:
     return lambda: daqp.solve(hessian, f, rows, upper, lower)
 
 
+def workspace_call(p: Problem) -> Callable[[], object]:
+    """
+    :param p: the problem
+    :return: the bare update and solve of a reused ``daqp.Model`` on its rows (what ``qp_correction`` calls)
+    """
+    d, k = len(p.mu), len(p.c)
+    model, sense, f = daqp.Model(), np.zeros(d + k, dtype=np.intc), -p.mu
+    upper, lower = np.concatenate([p.high, -p.c]), np.concatenate([p.low, np.full(k, -np.inf)])
+    model.setup(np.eye(d), f, p.g, upper, lower)
+
+    def call() -> object:
+        model.update(f=f, A=p.g, bupper=upper, blower=lower, sense=sense)
+        return model.solve()
+
+    return call
+
+
 def assembled_call(p: Problem) -> Callable[[], object]:
     """
     :param p: the problem
@@ -136,6 +153,7 @@ class Row(NamedTuple):
     p99: float  # µs
     raw: float  # µs
     assembled: float  # µs
+    workspace: float  # µs
     ratio: float
     target: str
     passed: bool
@@ -147,12 +165,13 @@ def correction_row(name: str, p: Problem, number: int, median_target: float, p99
     """
     result = qp_correction(p.mu, p.c, p.g, p.low, p.high)
     assert not result.infeasible and not np.array_equal(result.action, p.mu), name
-    calls = [lambda: qp_correction(p.mu, p.c, p.g, p.low, p.high), raw_call(p), assembled_call(p)]
-    ours, raw, assembled = per_call_us(calls, number)
+    calls = [lambda: qp_correction(p.mu, p.c, p.g, p.low, p.high), raw_call(p), assembled_call(p), workspace_call(p)]
+    ours, raw, assembled, workspace = per_call_us(calls, number)
     median, p99, raw_median = float(np.median(ours)), float(np.percentile(ours, 99)), float(np.median(raw))
     target = f"median <= {median_target:g}x" + (f", p99 <= {p99_target:g}x" if p99_target else "")
     passed = median <= median_target * raw_median and (p99_target is None or p99 <= p99_target * raw_median)
-    return Row(name, median, p99, raw_median, float(np.median(assembled)), median / raw_median, target, passed)
+    medians = float(np.median(assembled)), float(np.median(workspace))
+    return Row(name, median, p99, raw_median, *medians, median / raw_median, target, passed)
 
 
 def infeasible_row(name: str, p: Problem, feasible: Problem, number: int, target: float) -> Row:
@@ -164,7 +183,7 @@ def infeasible_row(name: str, p: Problem, feasible: Problem, number: int, target
     median, raw_median = float(np.median(ours)), float(np.median(raw))
     ratio = median / raw_median
     p99 = float(np.percentile(ours, 99))
-    return Row(name, median, p99, raw_median, np.nan, ratio, f"<= {target:g}x raw feasible", ratio <= target)
+    return Row(name, median, p99, raw_median, np.nan, np.nan, ratio, f"<= {target:g}x raw feasible", ratio <= target)
 
 
 def fast_path_row(number: int) -> Row:
@@ -174,16 +193,14 @@ def fast_path_row(number: int) -> Row:
     (ours,) = per_call_us([lambda: qp_correction(mu, p.c, p.g, p.low, p.high)], number)
     median = float(np.median(ours))
     p99 = float(np.percentile(ours, 99))
-    return Row("fast path: feasible, K=6 d=3", median, p99, np.nan, np.nan, np.nan, "<= 3 µs", median <= 3.0)
+    return Row("fast path: feasible, K=6 d=3", median, p99, np.nan, np.nan, np.nan, np.nan, "<= 3 µs", median <= 3.0)
 
 
 def dalal_row(number: int) -> Row:
     """:return: the row of the paper's closed form, for reference"""
     p = ball_problem(np.full(3, 0.85))
     (ours,) = per_call_us([lambda: dalal_correction(p.mu, p.c, p.g)], number)
-    return Row(
-        "dalal_correction, K=6 d=3", float(np.median(ours)), float(np.percentile(ours, 99)), np.nan, np.nan, np.nan, "-", True
-    )
+    return Row("dalal_correction, K=6 d=3", float(np.median(ours)), float(np.percentile(ours, 99)), *[np.nan] * 4, "-", True)
 
 
 def infeasible_memory_kib(p: Problem, calls: int) -> tuple[float, float]:
@@ -224,13 +241,12 @@ def main() -> None:
     for d in (2, 3, 6):
         rows.append(infeasible_row(f"infeasible, K=80 d={d}", infeasible_problem(80, d), vertex_problem(80, d), number, 50))
     print("raw: the bare daqp.solve call, its arrays built beforehand; +build: the least a caller does from (mu, c, g, box)")
-    print(f"{'problem':<42} {'ours µs':>8} {'p99 µs':>8} {'raw µs':>7} {'+build':>7} {'ratio':>6}  target (x raw)")
+    print("wksp: the bare update and solve of a reused daqp.Model (what qp_correction calls), its arrays built beforehand")
+    print(f"{'problem':<42} {'ours µs':>8} {'p99 µs':>8} {'raw µs':>7} {'+build':>7} {'wksp':>6} {'ratio':>6}  target (x raw)")
     for row in rows:
         verdict = "ok" if row.passed else "MISSED"
-        print(
-            f"{row.name:<42} {row.ours:8.1f} {row.p99:8.1f} {row.raw:7.1f} {row.assembled:7.1f} {row.ratio:6.2f}  "
-            f"{row.target} {verdict}"
-        )
+        times = f"{row.ours:8.1f} {row.p99:8.1f} {row.raw:7.1f} {row.assembled:7.1f} {row.workspace:6.1f}"
+        print(f"{row.name:<42} {times} {row.ratio:6.2f}  {row.target} {verdict}")
     for d in (2, 6):
         peak, held = infeasible_memory_kib(infeasible_problem(80, d), 2000)
         print(f"infeasible K=80 d={d}: peak {peak:.1f} KiB per correction, {held:+.1f} KiB held after 2000 more (flat)")

@@ -152,16 +152,16 @@ class SafetySignalModel(nn.Module):
         single = obs.ndim <= 1
         if (obs.size if single else obs.shape[-1]) != self.obs_dim:
             raise ValueError(f"expected observations of size {self.obs_dim}, got shape {obs.shape}")
-        lead = () if single else (len(obs.reshape(-1, self.obs_dim)),)
-        first, bias, *rest = self._numpy_parameters()
-        x = obs.reshape(*lead, self.obs_dim) @ first  # all H * K networks' first layer in one product
-        x += bias
-        x = x.reshape(*lead, self.num_outputs, 1, -1)
-        for i in range(0, len(rest), 2):
+        layers = self._numpy_params or self._numpy_parameters()
+        x = (obs.reshape(1) if obs.ndim == 0 else obs) if single else obs.reshape(-1, self.obs_dim)
+        x = x @ layers[0]  # the first layers of all H * K networks in one product
+        x += layers[1]
+        x = x.reshape(*x.shape[:-1], self.num_outputs, 1, -1)
+        for i in range(2, len(layers), 2):
             x = np.maximum(x, 0.0, out=x) if self.activation == "relu" else self._numpy_activation(x)
-            x = x @ rest[i]  # (..., H * K, 1, in) @ (H * K, in, out)
-            x += rest[i + 1]
-        out = x.reshape(*lead, self.num_outputs, -1)
+            x = x @ layers[i]  # (..., H * K, 1, in) @ (H * K, in, out)
+            x += layers[i + 1]
+        out = x.reshape(*x.shape[:-3], self.num_outputs, -1)
         g = out[..., : self.action_dim]
         return g, (out[..., self.action_dim] if self.drift else np.zeros(out.shape[:-1]))
 

@@ -268,6 +268,25 @@ def is_feasible(values: np.ndarray, action: np.ndarray, low: np.ndarray | None =
     return (low is None or bool((action >= low).all())) and (high is None or bool((action <= high).all()))
 
 
+def needs_correction(values: np.ndarray, action: np.ndarray, low: np.ndarray | None, high: np.ndarray | None) -> np.ndarray:
+    """
+    The samples of a batch that need a correction: some constraint value ``c_i + g_iᵀa`` above 0 (or NaN), or the
+    action outside the box.
+
+    :param values: the constraint values at the actions, shape (B, K)
+    :param action: the actions, shape (B, d)
+    :param low: the lower bound, broadcastable to (B, d), or None
+    :param high: the upper bound, broadcastable to (B, d), or None
+    :return: shape (B,), bool
+    """
+    need = np.logical_not((values <= 0.0).all(axis=1))
+    if low is not None:
+        need |= (action < low).any(axis=1)
+    if high is not None:
+        need |= (action > high).any(axis=1)
+    return np.asarray(need)
+
+
 def _wrap(like: ArrayLike, batch: _Batch, action: np.ndarray, multipliers: np.ndarray, infeasible: np.ndarray) -> Correction:
     """
     Restore the leading dimensions and return the result in the kind of the input action.
@@ -426,7 +445,7 @@ def _nearest(
         g = g.copy()
     upper, lower = np.concatenate((high, b)), np.concatenate((low, _no_lower(k)))
     # sense: every row a plain inequality. Without it, daqp 0.11 keeps the previous solve's active-set flags,
-    # and 68 of 30 000 random problems (d <= 3, K <= 6) came back wrong.
+    # and 83 of 30 000 random problems in a row (d <= 3, K <= 6) came back wrong (docs/safety_layer.md).
     if model.update(f=-mu, A=g, bupper=upper, blower=lower, sense=_inequalities(d + k)) < 0:
         return None
     x, _, flag, info = model.solve()
@@ -612,7 +631,7 @@ def _qp_flat(batch: _Batch, eps: float, tol: float, soft_weight: float | None) -
         return _clip(action, low, high), multipliers, infeasible
     low = np.full(d, -np.inf) if low is None else low
     high = np.full(d, np.inf) if high is None else high
-    todo = np.flatnonzero((values > 0).any(axis=1) | (mu < low).any(axis=1) | (mu > high).any(axis=1)).tolist()
+    todo = np.flatnonzero(needs_correction(values, mu, low, high)).tolist()
     shared = _Box(low, high) if low.ndim == high.ndim == 1 else None
     for i in todo:
         box = shared or _Box(low if low.ndim == 1 else low[i], high if high.ndim == 1 else high[i])

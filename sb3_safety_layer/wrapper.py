@@ -8,6 +8,7 @@ observation; it adds its own keys to each step's ``info`` (:data:`sb3_safety_lay
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -34,7 +35,7 @@ from sb3_safety_layer.info_keys import (
 )
 from sb3_safety_layer.model import SafetySignalModel
 from sb3_safety_layer.pretraining import resolve_safety_model
-from sb3_safety_layer.projection import all_finite, dalal_correction, is_feasible, qp_correction
+from sb3_safety_layer.projection import all_finite, dalal_correction, is_feasible, needs_correction, qp_correction
 
 MODES = ("qp", "dalal")
 
@@ -107,12 +108,12 @@ class SafetyLayer:
             raise ValueError(f"the proposed action contains NaN or inf: {action}")
         return proposed if proposed.ndim == len(batch_shape) + 1 else proposed.reshape(*batch_shape, -1)
 
-    def _solve(self, proposed: np.ndarray, offset: np.ndarray, g: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _solve(self, proposed: np.ndarray, offset: np.ndarray, g: np.ndarray) -> tuple[np.ndarray, int, bool]:
         """
-        :param proposed: the proposed action(s), (d,) or (B, d)
-        :param offset: ``c + h + margin`` of every output row, (H * K,) or (B, H * K)
-        :param g: the model's gradients, (H * K, d) or (B, H * K, d)
-        :return: the corrected action(s) inside the box, the number of active constraints and the infeasibility flags
+        :param proposed: one proposed action (d,)
+        :param offset: ``c + h + margin`` of every output row (H * K,)
+        :param g: the model's gradients (H * K, d)
+        :return: the corrected action inside the box, the number of active constraints, whether it was infeasible
         """
         if self.mode == "qp":
             correction = qp_correction(proposed, offset, g, self._low, self._high, soft_weight=self.soft_weight)
@@ -120,13 +121,13 @@ class SafetyLayer:
         else:
             correction = dalal_correction(proposed, offset, g)
             executed = np.clip(correction.action, self._low, self._high)
-        return executed, (np.asarray(correction.multipliers) > 0).sum(axis=-1), np.asarray(correction.infeasible)
+        return executed, int(np.count_nonzero(correction.multipliers)), bool(correction.infeasible)
 
     def correct(
         self, obs: np.ndarray, constraints: np.ndarray, proposed: np.ndarray
     ) -> tuple[np.ndarray, list[dict[str, Any]]]:
         """
-        Correct one action or a batch of them.
+        Correct one action or a batch of them; the solver runs only for the samples whose action needs it.
 
         :param obs: observation(s), shape (obs_dim,) or (B, obs_dim)
         :param constraints: current constraint values ``c(s)``, shape (K,) or (B, K)
@@ -143,35 +144,39 @@ class SafetyLayer:
         start = time.perf_counter()
         values = offset + (g @ proposed[..., None])[..., 0]
         single = proposed.ndim == 1
-        n = 1 if single else len(proposed)
-        executed, stats = proposed, [(False, 0.0, 0, False)] * n  # (intervened, norm, active rows, infeasible)
-        if not is_feasible(values, proposed, self._low, self._high):  # else nothing to correct: no solver call
-            executed, active, infeasible = self._solve(proposed, offset, g)
+        if single:  # as a batch of one
+            todo = [] if is_feasible(values, proposed, self._low, self._high) else [0]
+            proposed, offset, g, values = proposed[None], offset[None], g[None], values[None]
+        else:
+            todo = np.flatnonzero(needs_correction(values, proposed, self._low, self._high)).tolist()
+        executed, stats = proposed, [(False, 0.0, 0, False)] * len(proposed)  # (intervened, norm, active, infeasible)
+        if todo:
+            executed = proposed.copy()
+            for i in todo:
+                executed[i], active, infeasible = self._solve(proposed[i], offset[i], g[i])
+                norm = math.dist(executed[i].tolist(), proposed[i].tolist())
+                stats[i] = (norm > 1e-9, norm, active, infeasible)
             values = offset + (g @ executed[..., None])[..., 0]
-            norm = np.sqrt(np.square(executed - proposed).sum(axis=-1))
-            columns = (np.reshape(x, n).tolist() for x in (norm > 1e-9, norm, active, infeasible))
-            stats = list(zip(*columns, strict=True))
-        solve_time = time.perf_counter() - start
+        share = (time.perf_counter() - start) / len(proposed)
         k = self.model.num_constraints  # the next step's prediction: the first K outputs
-        predicted = values[..., :k] - margin[:k]
-        shape = (*proposed.shape[:-1], *self.action_space.shape)
-        action = executed.astype(self.action_space.dtype)
-        share = solve_time / n
-        rows = ((proposed,), (executed,), (predicted,)) if single else (proposed, executed, predicted)
+        predicted = values[:, :k] - margin[:k]
         infos = [
             {
                 ACTION_PROPOSED: mu,
                 ACTION_EXECUTED: a,
                 SAFETY_INTERVENED: intervened,
-                SAFETY_CORRECTION_NORM: norm_i,
+                SAFETY_CORRECTION_NORM: norm,
                 SAFETY_ACTIVE_CONSTRAINTS: count,
                 SAFETY_INFEASIBLE: flag,
                 SAFETY_PREDICTED_CONSTRAINT_VALUES: prediction,
                 SAFETY_SOLVE_TIME: share,
             }
-            for mu, a, prediction, (intervened, norm_i, count, flag) in zip(*rows, stats, strict=True)
+            for mu, a, prediction, (intervened, norm, count, flag) in zip(proposed, executed, predicted, stats, strict=True)
         ]
-        return (action if action.shape == shape else action.reshape(shape)), infos
+        shape = (*proposed.shape[:-1], *self.action_space.shape)
+        action = executed.astype(self.action_space.dtype)
+        action = action if action.shape == shape else action.reshape(shape)
+        return (action[0] if single else action), infos
 
 
 class SafetyLayerWrapper(gym.ActionWrapper[Any, np.ndarray, np.ndarray], gym.utils.RecordConstructorArgs):
