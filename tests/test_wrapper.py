@@ -9,6 +9,7 @@ from sb3_contrib import TQC
 from stable_baselines3 import DDPG, PPO, SAC, TD3
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.vec_env import DummyVecEnv
 
 from sb3_safety_layer import (
     ExecutedActionCallback,
@@ -17,6 +18,7 @@ from sb3_safety_layer import (
     SafetyLayerWrapper,
     SafetySignalModel,
     pretrain_safety_model,
+    wrapper,
 )
 from sb3_safety_layer.info_keys import LAYER_KEYS
 
@@ -198,6 +200,21 @@ def test_training_runs_with_every_algorithm(algo, ball_model):
     model.learn(300, callback=record)
     executed = np.concatenate(record.executed)
     assert len(executed) >= 300 and np.all(np.abs(executed) <= 1.0)
+
+
+def test_vec_env_wrapper_solves_only_for_the_envs_that_need_it(monkeypatch: pytest.MonkeyPatch) -> None:
+    calls = []
+    solve = wrapper.qp_correction
+    monkeypatch.setattr(wrapper, "qp_correction", lambda mu, *args, **kwargs: calls.append(mu) or solve(mu, *args, **kwargs))
+    venv = DummyVecEnv([EchoEnv] * 4)
+    model = constant_model(venv.observation_space, venv.action_space, np.array([[1.0, 0.0]]))
+    layered = SafetyLayerVecEnvWrapper(venv, model)
+    layered.reset()
+    actions = np.array([[0.5, 0.0], [1.5, 0.3], [0.9, -1.0], [2.0, 2.0]], dtype=np.float32)  # envs 1 and 3: a_0 > 1
+    _, _, _, infos = layered.step(actions)
+    np.testing.assert_allclose([mu.tolist() for mu in calls], actions[[1, 3]])
+    assert [info["safety_intervened"] for info in infos] == [False, True, False, True]
+    np.testing.assert_allclose([info["action_executed"] for info in infos], [[0.5, 0], [1, 0.3], [0.9, -1], [1, 2]], atol=1e-9)
 
 
 def test_vec_env_wrapper_matches_single_env_wrapper(ball_model):
