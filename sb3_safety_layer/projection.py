@@ -166,7 +166,7 @@ def _valid_small_box(low: np.ndarray | None, high: np.ndarray | None) -> bool:
     if low is None or high is None or low.shape != high.shape or low.size > _SMALL:
         return False
     return all(
-        -math.inf <= lo <= hi <= math.inf and lo < math.inf and hi > -math.inf
+        lo <= hi and lo < math.inf and hi > -math.inf  # NaN fails lo <= hi
         for lo, hi in zip(low.ravel().tolist(), high.ravel().tolist(), strict=True)
     )
 
