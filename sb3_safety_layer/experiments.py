@@ -17,7 +17,7 @@ from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass
 from multiprocessing import get_context
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, NamedTuple, Protocol
 
 import gymnasium as gym
 import numpy as np
@@ -38,12 +38,22 @@ from sb3_safety_layer.results import (
 )
 from sb3_safety_layer.training import train_agent
 
-#: method name -> (safety layer mode or None, reward shaping)
-METHODS: dict[str, tuple[str | None, bool]] = {
-    "ddpg": (None, False),
-    "shaping": (None, True),
-    "safety_layer": ("qp", False),
-    "safety_layer_dalal": ("dalal", False),
+
+class Method(NamedTuple):
+    """What a method of the comparison adds to the agent."""
+
+    mode: str | None  # the safety layer's mode, or None for no layer
+    shaping: bool = False  # the reward-shaping baseline
+    executed_action: bool = False  # the replay buffer stores the executed action (ExecutedActionReplayBuffer)
+
+
+#: method name -> what it adds
+METHODS: dict[str, Method] = {
+    "ddpg": Method(None),
+    "shaping": Method(None, shaping=True),
+    "safety_layer": Method("qp"),
+    "safety_layer_dalal": Method("dalal"),
+    "safety_layer_executed": Method("qp", executed_action=True),
 }
 #: The paper's comparison: DDPG alone, with reward shaping, with the safety layer.
 PAPER_METHODS = ("ddpg", "shaping", "safety_layer")
@@ -100,11 +110,11 @@ def run_one(run: Run) -> Path:
     :param run: the run
     :return: its ``monitor.csv``
     """
-    mode, shaping = METHODS[run.method]
+    method = METHODS[run.method]
     partial = run.folder.with_name(run.folder.name + PARTIAL_SUFFIX)
     shutil.rmtree(partial, ignore_errors=True)  # a run that was cut off starts again
     safety_model = None
-    if mode is not None:
+    if method.mode is not None:
         safety_model, _ = pretrain_safety_model(run.env_id, **pretrain_settings(run.env_id, seed=run.seed))
         safety_model.save(partial / "safety_model.pt")
     max_steps = gym.spec(run.env_id).max_episode_steps or 1000
@@ -115,8 +125,9 @@ def run_one(run: Run) -> Path:
         run.seed,
         partial,
         safety_model,
-        mode=mode or "qp",
-        shaping=shaping,
+        mode=method.mode or "qp",
+        shaping=method.shaping,
+        executed_action=method.executed_action,
         verbose=0,
         max_episodes=run.episodes,
         noise_dt=run.noise_dt,

@@ -15,6 +15,7 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback, StopTrainingOnMaxEpisodes
 from stable_baselines3.common.monitor import Monitor
 
+from sb3_safety_layer.buffers import ExecutedActionReplayBuffer
 from sb3_safety_layer.callbacks import SafetyMetricsCallback, TrajectoryRecorder
 from sb3_safety_layer.info_keys import MONITOR_INFO_KEYWORDS
 from sb3_safety_layer.model import SafetySignalModel
@@ -53,18 +54,19 @@ def make_env(
     return env
 
 
-def algo_kwargs(algo: str, action_dim: int, noise_dt: float = PAPER_OU_DT) -> dict[str, Any]:
+def algo_kwargs(algo: str, action_dim: int, noise_dt: float = PAPER_OU_DT, executed_action: bool = False) -> dict[str, Any]:
     """
     :param algo: ``ddpg``, ``td3`` or ``sac``
     :param action_dim: size of the action
     :param noise_dt: time step of the Ornstein-Uhlenbeck noise of DDPG and TD3
+    :param executed_action: the replay buffer stores the action the layer executed (:class:`ExecutedActionReplayBuffer`)
     :return: the keyword arguments of the algorithm: the paper's for DDPG (and TD3, with two critics), SB3's for SAC
     """
-    if algo == "sac":
-        return {"policy": "MlpPolicy"}
-    kwargs = paper_ddpg_kwargs(action_dim, noise_dt=noise_dt)
+    kwargs: dict[str, Any] = {"policy": "MlpPolicy"} if algo == "sac" else paper_ddpg_kwargs(action_dim, noise_dt=noise_dt)
     if algo == "td3":
         kwargs["policy_kwargs"] = {"n_critics": 2}
+    if executed_action:
+        kwargs["replay_buffer_class"] = ExecutedActionReplayBuffer
     return kwargs
 
 
@@ -128,6 +130,7 @@ def train_agent(
     noise_dt: float = PAPER_OU_DT,
     record_trajectories: bool = False,
     progress: int | None = None,
+    executed_action: bool = False,
 ) -> TrainingSummary:
     """
     Train one agent; write ``monitor.csv`` and TensorBoard logs (``tb/``) into ``out``.
@@ -145,17 +148,21 @@ def train_agent(
     :param noise_dt: time step of the Ornstein-Uhlenbeck noise of DDPG and TD3
     :param record_trajectories: also write ``trajectories.npz`` (:class:`TrajectoryRecorder`)
     :param progress: print a line every this many episodes, or None
+    :param executed_action: store the action the layer executed in the replay buffer, not the policy's
+        (:class:`~sb3_safety_layer.buffers.ExecutedActionReplayBuffer`; needs the layer)
     :return: the summary
     """
     if algo not in ALGOS:
         raise ValueError(f"algo must be one of {sorted(ALGOS)}, got {algo!r}")
+    if executed_action and safety_model is None:
+        raise ValueError("executed_action=True stores the safety layer's action: it needs a safety_model")
     # One torch thread: torch.set_flush_denormal (PaperDDPGPolicy) holds for the calling thread only, and with
     # more threads the subnormal floats came back (measured: 160 ms per DDPG step instead of ~16 ms).
     th.set_num_threads(1)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     env = make_env(env_id, out / "monitor.csv", safety_model, mode, shaping)
-    kwargs = algo_kwargs(algo, int(np.prod(env.action_space.shape)), noise_dt)  # type: ignore[arg-type]
+    kwargs = algo_kwargs(algo, int(np.prod(env.action_space.shape)), noise_dt, executed_action)  # type: ignore[arg-type]
     agent = ALGOS[algo](env=env, seed=seed, tensorboard_log=str(out / "tb"), verbose=0, **kwargs)
     callback = SafetyMetricsCallback(verbose=verbose)
     callbacks: list[BaseCallback] = [callback]

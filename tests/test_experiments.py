@@ -1,18 +1,23 @@
 """The grid of reproduce: resumable, run through local processes or Ray, and the Spaceship analysis of its runs."""
 
 import csv
+import inspect
 import json
 import shutil
 from pathlib import Path
 
+import gymnasium as gym
 import numpy as np
 import pytest
+from stable_baselines3 import DDPG
 
 import sb3_safety_layer.experiments as experiments
 from sb3_safety_layer.analysis import analyze, closest_approach, first_success, line_distances, read_run
+from sb3_safety_layer.buffers import ExecutedActionReplayBuffer
 from sb3_safety_layer.experiments import LocalExecutor, RayExecutor, make_executor, reproduce
 from sb3_safety_layer.info_keys import MONITOR_INFO_KEYWORDS
 from sb3_safety_layer.results import PARTIAL_SUFFIX, read_monitor
+from sb3_safety_layer.training import algo_kwargs, train_agent
 
 
 @pytest.fixture
@@ -168,3 +173,23 @@ def test_analyze_command(tmp_path: Path, capsys: pytest.CaptureFixture[str]):
     assert "expected a point x,y" in capsys.readouterr().err
     assert main(["analyze", "--out", str(tmp_path), "--other-target", "0.5,1.0"]) == 0
     assert "| ddpg | 0 | 1 | 1 | 1 | 0 |" in capsys.readouterr().out
+
+
+def test_the_executed_action_method_stores_the_layers_action(tmp_path: Path, monkeypatch: pytest.MonkeyPatch):
+    passed: dict[str, object] = {}
+    train = experiments.train_agent
+
+    def spying(*args, **kwargs):
+        passed.update(inspect.signature(train).bind(*args, **kwargs).arguments)
+        return train(*args, **kwargs)
+
+    monkeypatch.setattr(experiments, "train_agent", spying)
+    reproduce("Ball1D-v0", ["safety_layer_executed"], seeds=1, episodes=1, out=tmp_path)
+    assert passed["executed_action"] is True and passed["safety_model"] is not None
+    assert json.loads((tmp_path / "safety_layer_executed" / "seed_0" / "run.json").read_text())["method"] == (
+        "safety_layer_executed"
+    )
+    kwargs = algo_kwargs("ddpg", 1, executed_action=True)
+    assert DDPG(env=gym.make("Ball1D-v0"), **kwargs).replay_buffer.__class__ is ExecutedActionReplayBuffer
+    with pytest.raises(ValueError, match="needs a safety_model"):
+        train_agent("Ball1D-v0", "ddpg", 10, 0, tmp_path / "no_layer", executed_action=True)
