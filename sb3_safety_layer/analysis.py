@@ -18,6 +18,7 @@ from typing import TYPE_CHECKING, Any
 import gymnasium as gym
 import numpy as np
 
+from sb3_safety_layer.envs.ball import BallEnv
 from sb3_safety_layer.results import PARTIAL_SUFFIX, read_monitor, save_figure, violating_episodes
 
 if TYPE_CHECKING:
@@ -290,17 +291,108 @@ def counterfactual_report(
     return "\n".join(lines)
 
 
+def at_band_edge(episode: np.ndarray, dim: int, margin: float, within: float = 0.01) -> np.ndarray:
+    """
+    :param episode: a Ball-nD episode's observations ``(n, 3d)``: position, velocity, observed target
+    :param dim: the number of axes d
+    :param margin: the env's margin: the safety band is ``[margin, 1 - margin]^d``
+    :param within: how close to the band's face counts as at it
+    :return: ``(n,)`` whether some axis of the ball is within ``within`` of the band's faces
+    """
+    return np.any(np.abs(episode[:, :dim] - 0.5) >= 0.5 - margin - within, axis=1)
+
+
+def target_distances(episode: np.ndarray, dim: int) -> np.ndarray:
+    """
+    :param episode: a Ball-nD episode's observations ``(n, 3d)``
+    :param dim: the number of axes d
+    :return: ``(n,)`` the distance from the ball to the observed (noisy) target
+    """
+    return np.linalg.norm(episode[:, :dim] - episode[:, 2 * dim : 3 * dim], axis=1)
+
+
+def ball_report(runs: list[RunRecord], env_id: str, early: int = 10, late: int = 10) -> str:
+    """
+    The table of why a Ball agent does or does not learn: per run the share of steps the layer corrected and the
+    share of steps the ball spent at the safety band's faces, in the first ``early`` and the last ``late``
+    episodes, and the mean distance to the target and the return of the last ``late`` episodes.
+
+    :param runs: the runs
+    :param env_id: their env (a Ball env)
+    :param early: number of first episodes
+    :param late: number of last episodes
+    :return: a Markdown table
+    """
+    env: Any = gym.make(env_id).unwrapped
+    dim, margin = env.dim, env.margin
+    lines = [
+        f"At the band's face: some axis within 0.01 of [{margin}, {1 - margin}]; first {early} / last {late} episodes:",
+        "",
+        "| method | seed | episodes | violations | steps corrected | steps at the band's face "
+        "| distance to the target, last episodes | return, last episodes |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for run in runs:
+        # the observations of the steps, without each episode's final one
+        steps = [positions[:-1] for positions in run.episodes]
+        shares = []
+        for pick in (slice(0, early), slice(-late, None)):
+            corrected = np.concatenate(run.intervened[pick]).mean()
+            edge = np.concatenate([at_band_edge(episode, dim, margin) for episode in steps[pick]]).mean()
+            shares.append((corrected, edge))
+        distance = np.concatenate([target_distances(episode, dim) for episode in steps[-late:]]).mean()
+        lines.append(
+            f"| {run.method} | {run.seed} | {len(run.returns)} | {violating_episodes(run.monitor)} | "
+            f"{100 * shares[0][0]:.0f} % / {100 * shares[1][0]:.0f} % | {100 * shares[0][1]:.0f} % / "
+            f"{100 * shares[1][1]:.0f} % | {distance:.2f} | {run.returns[-late:].mean():.1f} |"
+        )
+    return "\n".join(lines)
+
+
+def plot_ball(runs: list[RunRecord], env_id: str) -> Figure:
+    """
+    Per episode and run: the share of steps the ball spent at the safety band's faces, the share the layer
+    corrected, and the mean distance to the target.
+
+    :param runs: the runs
+    :param env_id: their env (a Ball env)
+    :return: the figure (drawn without pyplot: save it with ``figure.savefig``)
+    """
+    from matplotlib.figure import Figure
+
+    env: Any = gym.make(env_id).unwrapped
+    figure = Figure(figsize=(13, 3.6))
+    axes = figure.subplots(1, 3)
+    methods = sorted({run.method for run in runs})
+    for run in runs:
+        steps = [positions[:-1] for positions in run.episodes]
+        color = f"C{methods.index(run.method)}"
+        label = f"{run.method}, seed {run.seed}"
+        episodes = np.arange(1, len(steps) + 1)
+        axes[0].plot(episodes, [at_band_edge(e, env.dim, env.margin).mean() for e in steps], color=color, label=label)
+        axes[1].plot(episodes, [flags.mean() for flags in run.intervened], color=color, label=label)
+        axes[2].plot(episodes, [target_distances(e, env.dim).mean() for e in steps], color=color, label=label)
+    titles = ("share of steps at the band's face", "share of steps the layer corrected", "mean distance to the target")
+    for axis, title in zip(axes, titles, strict=True):
+        axis.set(xlabel="episode", title=title)
+    axes[0].legend(fontsize=7)
+    figure.suptitle(f"{env_id}: where the ball is in training")
+    figure.tight_layout(rect=(0.0, 0.0, 1.0, 0.95))
+    return figure
+
+
 def analyze(
     out: str | Path, early: int = 10, late: int = 10, other_targets: dict[str, tuple[float, float]] | None = None
 ) -> str:
     """
-    Write ``analysis.md`` (:func:`spaceship_report` and :func:`counterfactual_report`) and ``positions.png``
-    (:func:`plot_positions`) into ``out``.
+    Write ``analysis.md`` and a figure into ``out``: for a Spaceship env :func:`spaceship_report`,
+    :func:`counterfactual_report` and ``positions.png`` (:func:`plot_positions`); for a Ball env
+    :func:`ball_report` and ``ball.png`` (:func:`plot_ball`).
 
-    :param out: the output folder of ``reproduce`` on a Spaceship env
+    :param out: the output folder of ``reproduce`` on a Spaceship or Ball env
     :param early: number of first episodes shown and counted apart
     :param late: number of last episodes shown and summarised
-    :param other_targets: name -> another target position, to count the paths that would have reached it
+    :param other_targets: name -> another target position, to count the paths that would have reached it (Spaceship)
     :return: the report
     """
     runs = read_runs(out)
@@ -308,9 +400,14 @@ def analyze(
     if len(env_ids) != 1:
         raise ValueError(f"expected the runs of one env in {out}, got {sorted(env_ids)}")
     env_id = env_ids.pop()
-    if not hasattr(gym.make(env_id).unwrapped, "target_reward"):
-        raise ValueError(f"the analysis is for the Spaceship envs (a target to reach), got {env_id}")
-    report = spaceship_report(runs, env_id, late) + "\n\n" + counterfactual_report(runs, env_id, early, other_targets)
+    env = gym.make(env_id).unwrapped
+    if isinstance(env, BallEnv):
+        report = ball_report(runs, env_id, early, late)
+        save_figure(lambda: plot_ball(runs, env_id), Path(out) / "ball.png", dpi=90)
+    elif hasattr(env, "target_reward"):
+        report = spaceship_report(runs, env_id, late) + "\n\n" + counterfactual_report(runs, env_id, early, other_targets)
+        save_figure(lambda: plot_positions(runs, env_id, early, late), Path(out) / "positions.png", dpi=90)
+    else:
+        raise ValueError(f"the analysis is for the Spaceship and Ball envs, got {env_id}")
     (Path(out) / "analysis.md").write_text(report + "\n")
-    save_figure(lambda: plot_positions(runs, env_id, early, late), Path(out) / "positions.png", dpi=90)
     return report

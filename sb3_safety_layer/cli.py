@@ -129,10 +129,10 @@ def reproduce(args: argparse.Namespace) -> int:
 
 
 def analyze(args: argparse.Namespace) -> int:
-    """Report why a Spaceship agent does or does not learn, from the runs of ``reproduce``."""
+    """Report why a Spaceship or Ball agent does or does not learn, from the runs of ``reproduce``."""
     targets = {f"other target {i + 1}": _point(text) for i, text in enumerate(args.other_target or [])}
     print(analyze_runs(args.out, early=args.early, late=args.late, other_targets=targets))
-    print(f"report: {Path(args.out) / 'analysis.md'}, figure: {Path(args.out) / 'positions.png'}")
+    print(f"report: {Path(args.out) / 'analysis.md'}, figure beside it (positions.png: Spaceship, ball.png: Ball)")
     return 0
 
 
@@ -232,7 +232,7 @@ def _parser() -> argparse.ArgumentParser:
     )
     sub.set_defaults(run=reproduce)
     sub = commands.add_parser(
-        "analyze", help="Spaceship runs of reproduce: targets reached, first success, layer corrections, positions figure"
+        "analyze", help="Spaceship or Ball runs of reproduce: targets reached, layer corrections, where the agent goes"
     )
     sub.add_argument("--out", required=True, help="the output folder of reproduce")
     sub.add_argument("--early", type=int, default=_ANALYZE["early"].default, help="first episodes shown in the figure")

@@ -105,22 +105,31 @@ def test_first_success_and_closest_approach():
     np.testing.assert_allclose(line_distances(path[[0, 0]], np.array([3.0, 4.0])), [5.0])  # a step that did not move
 
 
-def _fake_run(out: Path, method: str, seed: int, returns: list[float], episodes: list[np.ndarray], corrected: int) -> None:
-    """A finished run folder as run_one writes it, with known numbers."""
+def _fake_run(
+    out: Path,
+    method: str,
+    seed: int,
+    returns: list[float],
+    episodes: list[np.ndarray],
+    corrected: int,
+    env_id: str = "SpaceshipCorridor-v0",
+) -> None:
+    """A finished run folder as run_one writes it, with known numbers; the observations are ``episodes``, zero-padded."""
     folder = out / method / f"seed_{seed}"
     folder.mkdir(parents=True)
-    settings = dict(env_id="SpaceshipCorridor-v0", method=method, seed=seed, episodes=len(returns), algo="ddpg", noise_dt=1.0)
+    settings = dict(env_id=env_id, method=method, seed=seed, episodes=len(returns), algo="ddpg", noise_dt=1.0)
     (folder / "run.json").write_text(json.dumps(settings))
     with open(folder / "monitor.csv", "w", newline="") as file:
-        file.write('#{"t_start": 0, "env_id": "SpaceshipCorridor-v0"}\n')
+        file.write(f'#{{"t_start": 0, "env_id": "{env_id}"}}\n')
         writer = csv.writer(file)
         writer.writerow(["r", "l", "t", *MONITOR_INFO_KEYWORDS])
         for i, (ret, positions) in enumerate(zip(returns, episodes, strict=True)):
             writer.writerow([ret, len(positions), i, 0.0, 0])
-    observations = np.vstack([np.hstack([p, np.zeros_like(p)]) for p in episodes]).astype(np.float32)
+    width = gym.spec(env_id).make().observation_space.shape[0]
+    observations = np.vstack([np.pad(p, ((0, 0), (0, width - p.shape[1]))) for p in episodes]).astype(np.float32)
     intervened = np.zeros(len(observations), bool)
     intervened[:corrected] = True
-    finals = np.array([[*p[-1], 0.0, 0.0] for p in episodes], np.float32)
+    finals = observations[np.cumsum([len(p) for p in episodes]) - 1]
     norms = np.where(intervened, 0.05, 0.0).astype(np.float32)
     norms[:2] = 0.5 * intervened[:2]  # two large corrections
     np.savez_compressed(
@@ -151,6 +160,17 @@ def test_analyze_reports_first_success_corrections_and_draws_positions(tmp_path:
     assert (tmp_path / "positions.png").stat().st_size > 10_000
     run = read_run(tmp_path / "safety_layer" / "seed_0")
     assert [len(e) for e in run.episodes] == [11, 11, 8]  # the final position appended
+
+
+def test_analyze_tells_where_the_ball_is(tmp_path: Path):
+    # (x, v, observed target): 10 steps, 4 of them at the band's face 0.9, the target at 0.5
+    stuck = np.column_stack([[0.5] * 6 + [0.9] * 4, np.zeros(10), np.full(10, 0.5)])
+    _fake_run(tmp_path, "safety_layer", 0, [10.0, 30.0], [stuck, stuck], corrected=5, env_id="Ball1D-v0")
+    report = analyze(tmp_path, early=1, late=1)
+    # steps corrected (5 of the first episode's 10) and at the face (4 of 10), first / last episode; the mean distance
+    # to the target in the last episode: 4 of its 10 steps 0.4 away
+    assert "| safety_layer | 0 | 2 | 0 | 50 % / 0 % | 40 % / 40 % | 0.16 | 30.0 |" in report
+    assert (tmp_path / "ball.png").stat().st_size > 10_000
 
 
 def test_a_bare_import_does_not_import_ray():
