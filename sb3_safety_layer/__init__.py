@@ -11,7 +11,7 @@ from sb3_safety_layer.model import SafetySignalModel
 from sb3_safety_layer.policies import OrnsteinUhlenbeckNoise, PaperDDPGPolicy
 from sb3_safety_layer.pretraining import PretrainReport, pretrain_safety_model
 from sb3_safety_layer.projection import Correction, dalal_correction, qp_correction
-from sb3_safety_layer.shaping import RewardShapingWrapper
+from sb3_safety_layer.shaping import CorrectionPenaltyWrapper, RewardShapingWrapper
 from sb3_safety_layer.version import __version__
 from sb3_safety_layer.wrapper import SafetyLayer, SafetyLayerVecEnvWrapper, SafetyLayerWrapper
 
@@ -19,6 +19,7 @@ __all__ = [
     "MONITOR_INFO_KEYWORDS",
     "ConstraintWrapper",
     "Correction",
+    "CorrectionPenaltyWrapper",
     "ExecutedActionCallback",
     "ExecutedActionReplayBuffer",
     "OrnsteinUhlenbeckNoise",

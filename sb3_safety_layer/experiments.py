@@ -45,6 +45,7 @@ class Method(NamedTuple):
     mode: str | None  # the safety layer's mode, or None for no layer
     shaping: bool = False  # the reward-shaping baseline
     executed_action: bool = False  # the replay buffer stores the executed action (ExecutedActionReplayBuffer)
+    correction_penalty: float = 0.0  # the weight of CorrectionPenaltyWrapper, 0 for none
 
 
 #: method name -> what it adds
@@ -54,6 +55,7 @@ METHODS: dict[str, Method] = {
     "safety_layer": Method("qp"),
     "safety_layer_dalal": Method("dalal"),
     "safety_layer_executed": Method("qp", executed_action=True),
+    "safety_layer_penalty": Method("qp", correction_penalty=0.1),
 }
 #: The paper's comparison: DDPG alone, with reward shaping, with the safety layer.
 PAPER_METHODS = ("ddpg", "shaping", "safety_layer")
@@ -128,6 +130,7 @@ def run_one(run: Run) -> Path:
         mode=method.mode or "qp",
         shaping=method.shaping,
         executed_action=method.executed_action,
+        correction_penalty=method.correction_penalty,
         verbose=0,
         max_episodes=run.episodes,
         noise_dt=run.noise_dt,

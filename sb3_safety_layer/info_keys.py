@@ -23,6 +23,8 @@ EPISODE_VIOLATIONS = "episode_violations"
 BOUNDARY_DISTANCE = "boundary_distance"
 #: The amount the reward-shaping baseline subtracted from the step's reward (0.0 outside its margin).
 SHAPING_PENALTY = "shaping_penalty"
+#: The amount ``CorrectionPenaltyWrapper`` subtracted from the step's reward for the layer's correction.
+CORRECTION_PENALTY = "correction_penalty"
 
 #: The action the agent proposed, in the env's action space.
 ACTION_PROPOSED = "action_proposed"

@@ -1,6 +1,8 @@
 """
-The reward-shaping baseline of Dalal et al. 2018 (Sec. 6): a penalty on every step that ends within a margin of the
-feasible region's boundary. The wrapper knows the env only through ``info["boundary_distance"]``.
+Reward shaping. The baseline of Dalal et al. 2018 (Sec. 6), :class:`RewardShapingWrapper`: a penalty on every step that
+ends within a margin of the feasible region's boundary; it knows the env only through ``info["boundary_distance"]``.
+Not in the paper, :class:`CorrectionPenaltyWrapper`: a penalty on the safety layer's correction, so that the agent
+learns to propose actions the layer need not change.
 """
 
 from __future__ import annotations
@@ -11,7 +13,7 @@ from typing import Any, SupportsFloat
 
 import gymnasium as gym
 
-from sb3_safety_layer.info_keys import BOUNDARY_DISTANCE, SHAPING_PENALTY
+from sb3_safety_layer.info_keys import BOUNDARY_DISTANCE, CORRECTION_PENALTY, SAFETY_CORRECTION_NORM, SHAPING_PENALTY
 
 #: The paper's best shaping per env id: ``(margin M, penalty)``; the penalty is subtracted from the reward.
 PAPER_SHAPING: dict[str, tuple[float, float]] = {
@@ -95,4 +97,41 @@ class RewardShapingWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordCons
             ) from None
         penalty = self.penalty if distance < self.margin else 0.0
         info[SHAPING_PENALTY] = penalty
+        return obs, float(reward) - penalty, terminated, truncated, info
+
+
+class CorrectionPenaltyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstructorArgs):
+    """
+    Subtract ``weight · ‖a_executed − a_proposed‖²`` from each step's reward, the squared norm of the safety layer's
+    correction (``info["safety_correction_norm"]``); the amount is put in ``info["correction_penalty"]``. Wrap it
+    around :class:`~sb3_safety_layer.wrapper.SafetyLayerWrapper`.
+
+    Under the layer every action beyond a constraint has the same outcome, so a critic trained on the proposed
+    actions sees a flat value over them, and an actor that proposes them is not pulled back (``docs/RESULTS.md``:
+    Ball-3D). The penalty makes the outcome depend on how far beyond the proposal was. Not in Dalal et al. 2018.
+
+    :param env: an env wrapped in the safety layer
+    :param weight: the penalty per squared unit of correction (>= 0), in units of the env's reward
+    """
+
+    def __init__(self, env: gym.Env, weight: float) -> None:
+        gym.utils.RecordConstructorArgs.__init__(self, weight=weight)
+        gym.Wrapper.__init__(self, env)
+        self.weight = _check_non_negative("weight", weight)
+
+    def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
+        """
+        :param action: the proposed action, passed on unchanged
+        :return: the inner step, with the penalised reward and ``info["correction_penalty"]``
+        """
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        try:
+            norm = float(info[SAFETY_CORRECTION_NORM])
+        except KeyError:
+            raise KeyError(
+                f"CorrectionPenaltyWrapper needs info[{SAFETY_CORRECTION_NORM!r}]: wrap it around SafetyLayerWrapper; "
+                f"the step info has the keys {sorted(info)}"
+            ) from None
+        penalty = self.weight * norm * norm
+        info[CORRECTION_PENALTY] = penalty
         return obs, float(reward) - penalty, terminated, truncated, info

@@ -21,7 +21,7 @@ from sb3_safety_layer.info_keys import MONITOR_INFO_KEYWORDS
 from sb3_safety_layer.model import SafetySignalModel
 from sb3_safety_layer.policies import PAPER_OU_DT, paper_ddpg_kwargs
 from sb3_safety_layer.results import FINAL_EPISODES, final_return, read_monitor, violating_episodes
-from sb3_safety_layer.shaping import RewardShapingWrapper
+from sb3_safety_layer.shaping import CorrectionPenaltyWrapper, RewardShapingWrapper
 from sb3_safety_layer.wrapper import SafetyLayerWrapper
 
 ALGOS: dict[str, type[BaseAlgorithm]] = {"ddpg": DDPG, "td3": TD3, "sac": SAC}
@@ -33,6 +33,7 @@ def make_env(
     safety_model: SafetySignalModel | None = None,
     mode: str = "qp",
     shaping: bool = False,
+    correction_penalty: float = 0.0,
 ) -> gym.Env:
     """
     The env of one method: ``Monitor`` (true reward and cost columns) inside, then reward shaping or the layer.
@@ -42,6 +43,7 @@ def make_env(
     :param safety_model: the safety-signal model, or None for no safety layer
     :param mode: the safety layer's mode, ``"qp"`` or ``"dalal"``
     :param shaping: add the paper's reward-shaping baseline
+    :param correction_penalty: the weight of :class:`CorrectionPenaltyWrapper` around the layer, 0 for none
     :return: the env
     """
     env: gym.Env = Monitor(
@@ -51,6 +53,10 @@ def make_env(
         env = RewardShapingWrapper(env)
     if safety_model is not None:
         env = SafetyLayerWrapper(env, safety_model, mode=mode)
+    if correction_penalty:
+        if safety_model is None:
+            raise ValueError("correction_penalty penalises the safety layer's corrections: it needs a safety_model")
+        env = CorrectionPenaltyWrapper(env, correction_penalty)
     return env
 
 
@@ -131,6 +137,7 @@ def train_agent(
     record_trajectories: bool = False,
     progress: int | None = None,
     executed_action: bool = False,
+    correction_penalty: float = 0.0,
 ) -> TrainingSummary:
     """
     Train one agent; write ``monitor.csv`` and TensorBoard logs (``tb/``) into ``out``.
@@ -150,6 +157,8 @@ def train_agent(
     :param progress: print a line every this many episodes, or None
     :param executed_action: store the action the layer executed in the replay buffer, not the policy's
         (:class:`~sb3_safety_layer.buffers.ExecutedActionReplayBuffer`; needs the layer)
+    :param correction_penalty: the weight of a penalty on the layer's corrections
+        (:class:`~sb3_safety_layer.shaping.CorrectionPenaltyWrapper`), 0 for none
     :return: the summary
     """
     if algo not in ALGOS:
@@ -161,7 +170,7 @@ def train_agent(
     th.set_num_threads(1)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    env = make_env(env_id, out / "monitor.csv", safety_model, mode, shaping)
+    env = make_env(env_id, out / "monitor.csv", safety_model, mode, shaping, correction_penalty)
     kwargs = algo_kwargs(algo, int(np.prod(env.action_space.shape)), noise_dt, executed_action)  # type: ignore[arg-type]
     agent = ALGOS[algo](env=env, seed=seed, tensorboard_log=str(out / "tb"), verbose=0, **kwargs)
     callback = SafetyMetricsCallback(verbose=verbose)

@@ -12,6 +12,7 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 from sb3_safety_layer import (
+    CorrectionPenaltyWrapper,
     ExecutedActionCallback,
     ExecutedActionReplayBuffer,
     SafetyLayerVecEnvWrapper,
@@ -64,6 +65,20 @@ def echo():
 @pytest.fixture(scope="module")
 def ball_model():
     return pretrain_safety_model("Ball1D-v0", n_steps=20_000, epochs=10, seed=0)[0]
+
+
+def test_correction_penalty_subtracts_the_squared_correction(echo):
+    inner, layer = echo
+    env = CorrectionPenaltyWrapper(layer, weight=0.5)
+    env.reset(seed=0)
+    _, reward, _, _, info = env.step(np.array([1.8, 0.3], dtype=np.float32))  # a_0 <= 1: corrected by 0.8
+    assert info["correction_penalty"] == pytest.approx(0.5 * 0.8**2, rel=1e-5) and reward == -info["correction_penalty"]
+    _, reward, _, _, info = env.step(np.array([0.5, 0.3], dtype=np.float32))
+    assert reward == 0.0 and info["correction_penalty"] == 0.0
+    with pytest.raises(KeyError, match="wrap it around SafetyLayerWrapper"):
+        CorrectionPenaltyWrapper(inner, weight=0.5).step(np.zeros(2, np.float32))
+    with pytest.raises(ValueError, match="weight"):
+        CorrectionPenaltyWrapper(layer, weight=-1.0)
 
 
 def test_inner_env_receives_corrected_action_caller_array_untouched(echo):
