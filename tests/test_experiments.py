@@ -17,7 +17,7 @@ from sb3_safety_layer.buffers import ExecutedActionReplayBuffer
 from sb3_safety_layer.experiments import LocalExecutor, RayExecutor, make_executor, reproduce
 from sb3_safety_layer.info_keys import MONITOR_INFO_KEYWORDS
 from sb3_safety_layer.results import PARTIAL_SUFFIX, read_monitor
-from sb3_safety_layer.training import algo_kwargs, train_agent
+from sb3_safety_layer.training import algo_kwargs, make_env, train_agent
 
 
 @pytest.fixture
@@ -213,3 +213,6 @@ def test_the_executed_action_method_stores_the_layers_action(tmp_path: Path, mon
     assert DDPG(env=gym.make("Ball1D-v0"), **kwargs).replay_buffer.__class__ is ExecutedActionReplayBuffer
     with pytest.raises(ValueError, match="needs a safety_model"):
         train_agent("Ball1D-v0", "ddpg", 10, 0, tmp_path / "no_layer", executed_action=True)
+    with pytest.raises(ValueError, match="needs a safety_model"):
+        make_env("Ball1D-v0", correction_penalty=0.1)
+    assert experiments.METHODS["safety_layer_penalty"].correction_penalty > 0
