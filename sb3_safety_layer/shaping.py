@@ -108,7 +108,7 @@ class CorrectionPenaltyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.Record
 
     Under the layer every action beyond a constraint has the same outcome, so a critic trained on the proposed
     actions sees a flat value over them, and an actor that proposes them is not pulled back (``docs/RESULTS.md``:
-    Ball-3D). The penalty makes the outcome depend on how far beyond the proposal was. Not in Dalal et al. 2018.
+    Ball-3D). The penalty makes the outcome depend on how far beyond the constraint the proposal was. Not in Dalal et al. 2018.
 
     :param env: an env wrapped in the safety layer
     :param weight: the penalty per squared unit of correction (>= 0), in units of the env's reward

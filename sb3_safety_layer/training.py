@@ -36,7 +36,8 @@ def make_env(
     correction_penalty: float = 0.0,
 ) -> gym.Env:
     """
-    The env of one method: ``Monitor`` (true reward and cost columns) inside, then reward shaping or the layer.
+    The env of one method: ``Monitor`` (true reward and cost columns) inside, then reward shaping or the layer (and a
+    penalty on its corrections).
 
     :param env_id: the env id
     :param monitor_file: where the ``Monitor`` writes its CSV, or None
