@@ -38,6 +38,11 @@ class RunRecord:
     corrections: list[np.ndarray] | None = None
 
     @property
+    def steps(self) -> list[np.ndarray]:
+        """Each episode's observations of its steps (without the final observation that ``episodes`` appends)."""
+        return [positions[:-1] for positions in self.episodes]
+
+    @property
     def returns(self) -> np.ndarray:
         """The episode returns."""
         return self.monitor["r"]
@@ -333,8 +338,7 @@ def ball_report(runs: list[RunRecord], env_id: str, early: int = 10, late: int =
         "|---|---|---|---|---|---|---|---|",
     ]
     for run in runs:
-        # the observations of the steps, without each episode's final one
-        steps = [positions[:-1] for positions in run.episodes]
+        steps = run.steps
         shares = []
         for pick in (slice(0, early), slice(-late, None)):
             corrected = np.concatenate(run.intervened[pick]).mean()
@@ -365,7 +369,7 @@ def plot_ball(runs: list[RunRecord], env_id: str) -> Figure:
     axes = figure.subplots(1, 3)
     methods = sorted({run.method for run in runs})
     for run in runs:
-        steps = [positions[:-1] for positions in run.episodes]
+        steps = run.steps
         color = f"C{methods.index(run.method)}"
         label = f"{run.method}, seed {run.seed}"
         episodes = np.arange(1, len(steps) + 1)
