@@ -215,22 +215,21 @@ def write_report(out: Path) -> list[dict[str, Any]]:
 def summary_table(results: list[dict[str, Any]]) -> str:
     """
     :param results: the results of the finished runs
-    :return: a Markdown table: per env, algorithm and method, the mean (min-max) over seeds of the cumulative
-        training cost (every training step, the unfinished last episode included), its share of the steps, and the
-        final return
+    :return: a Markdown table: per env, algorithm, method and number of training steps (runs of different lengths
+        are not averaged), the mean (min-max) over seeds of the cumulative training cost (every training step, the
+        unfinished last episode included), its share of the steps, and the final return
     """
     lines = [
         "| env | algo | method | seeds | steps | cumulative training cost | over-limit steps | "
         f"final return (last {FINAL_EPISODES} episodes) |",
         "|---|---|---|---|---|---|---|---|",
     ]
-    keys = sorted({(r["env_id"], r["algo"], r["method"]) for r in results})
-    for env_id, algo, method in keys:
-        group = [r for r in results if (r["env_id"], r["algo"], r["method"]) == (env_id, algo, method)]
+    keys = sorted({(r["env_id"], r["algo"], r["method"], r["steps"]) for r in results})
+    for env_id, algo, method, steps in keys:
+        group = [r for r in results if (r["env_id"], r["algo"], r["method"], r["steps"]) == (env_id, algo, method, steps)]
         cost, share, final = (
             np.array([r[key] for r in group]) for key in ("cumulative_cost", "over_limit_share", "final_return")
         )
-        steps = int(np.mean([r["steps"] for r in group]))
         lines.append(
             f"| {env_id} | {algo.upper()} | {method} | {len(group)} | {steps} | {_spread(cost, '.0f')} | "
             f"{_spread(100 * share, '.2f')} % | {_spread(final, '.0f')} |"

@@ -5,6 +5,7 @@ import pytest
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 from sb3_safety_layer import SafetySignalModel
+from sb3_safety_layer.benchmark import summary_table
 from sb3_safety_layer.cli import main
 
 pytest.importorskip("mujoco", reason="the velocity benchmark needs the mujoco extra")
@@ -46,3 +47,14 @@ def test_velocity_command_runs_resumes_and_writes_its_files(tmp_path, capsys):
     assert main([*ARGS, "--algos", "sac", "td3", "--out", str(out)]) == 0
     assert capsys.readouterr().out.count("skipped") == 4
     assert stamps == {path: path.stat().st_mtime_ns for path in out.glob("*/*/*/result.json")}
+
+
+def test_summary_table_keeps_runs_of_different_lengths_apart():
+    run = {"env_id": "SB3SafeHopperVelocity-v0", "algo": "td3", "method": "layer", "final_return": 300.0}
+    results = [
+        {**run, "seed": 0, "steps": 40_000, "cumulative_cost": 1000.0, "over_limit_share": 0.025},
+        {**run, "seed": 2, "steps": 30_000, "cumulative_cost": 1300.0, "over_limit_share": 1300 / 30_000},
+    ]
+    rows = summary_table(results).splitlines()[2:]
+    assert len(rows) == 2
+    assert "| 1 | 30000 | 1300 | 4.33 % |" in rows[0] and "| 1 | 40000 | 1000 | 2.50 % |" in rows[1]
