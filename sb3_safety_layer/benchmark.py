@@ -224,9 +224,8 @@ def summary_table(results: list[dict[str, Any]]) -> str:
         f"final return (last {FINAL_EPISODES} episodes) |",
         "|---|---|---|---|---|---|---|---|",
     ]
-    keys = sorted({(r["env_id"], r["algo"], r["method"], r["steps"]) for r in results})
-    for env_id, algo, method, steps in keys:
-        group = [r for r in results if (r["env_id"], r["algo"], r["method"], r["steps"]) == (env_id, algo, method, steps)]
+    for env_id, algo, method, steps in sorted({_row_key(r) for r in results}):
+        group = [r for r in results if _row_key(r) == (env_id, algo, method, steps)]
         cost, share, final = (
             np.array([r[key] for r in group]) for key in ("cumulative_cost", "over_limit_share", "final_return")
         )
@@ -235,6 +234,11 @@ def summary_table(results: list[dict[str, Any]]) -> str:
             f"{_spread(100 * share, '.2f')} % | {_spread(final, '.0f')} |"
         )
     return "\n".join(lines)
+
+
+def _row_key(result: dict[str, Any]) -> tuple[str, str, str, int]:
+    """:return: what a row of the summary holds the runs of: env, algorithm, method, training steps"""
+    return result["env_id"], result["algo"], result["method"], result["steps"]
 
 
 def _spread(values: np.ndarray, spec: str) -> str:
