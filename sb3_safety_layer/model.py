@@ -153,15 +153,14 @@ class SafetySignalModel(nn.Module):
         if (obs.size if single else obs.shape[-1]) != self.obs_dim:
             raise ValueError(f"expected observations of size {self.obs_dim}, got shape {obs.shape}")
         layers = self._numpy_params or self._numpy_parameters()
-        x = (obs.reshape(1) if obs.ndim == 0 else obs) if single else obs.reshape(-1, self.obs_dim)
-        x = x @ layers[0]  # the first layers of all H * K networks in one product
+        x = (obs.reshape(1, -1) if single else obs.reshape(-1, self.obs_dim)) @ layers[0]  # all first layers at once
         x += layers[1]
-        x = x.reshape(*x.shape[:-1], self.num_outputs, 1, -1)
+        x = x.reshape(len(x), self.num_outputs, -1).transpose(1, 0, 2)  # (H * K, B, hidden): one product per network
         for i in range(2, len(layers), 2):
             x = np.maximum(x, 0.0, out=x) if self.activation == "relu" else self._numpy_activation(x)
-            x = x @ layers[i]  # (..., H * K, 1, in) @ (H * K, in, out)
+            x = x @ layers[i]  # (H * K, B, in) @ (H * K, in, out)
             x += layers[i + 1]
-        out = x.reshape(*x.shape[:-3], self.num_outputs, -1)
+        out = x[:, 0] if single else x.transpose(1, 0, 2)
         g = out[..., : self.action_dim]
         return g, (out[..., self.action_dim] if self.drift else np.zeros(out.shape[:-1]))
 

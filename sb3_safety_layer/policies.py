@@ -8,13 +8,23 @@ noise class gives the OU process a settable time step (SB3's default is 0.01; th
 from __future__ import annotations
 
 from collections.abc import Callable, Iterable
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.noise import OrnsteinUhlenbeckActionNoise
-from stable_baselines3.td3.policies import TD3Policy
+from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
+from stable_baselines3.common.type_aliases import PyTorchObs
+from stable_baselines3.sac.policies import Actor as SACActor
+from stable_baselines3.sac.policies import SACPolicy
+from stable_baselines3.td3.policies import Actor, TD3Policy
+
+from sb3_safety_layer.last_layer import SafetyCorrection
+from sb3_safety_layer.model import SafetySignalModel
+from sb3_safety_layer.wrapper import SafetyLayer
 
 #: The OU time step of ``paper_ddpg_kwargs`` and the zoo configs: 1, as in the paper's public reproduction
 #: (kollerlukas/safe-explorer, whose process comes from rlkit); the paper does not state it. OpenAI baselines' process,
@@ -159,3 +169,125 @@ def paper_ddpg_kwargs(action_dim: int, noise_dt: float = PAPER_OU_DT) -> dict[st
         gamma=0.99,
         action_noise=noise,
     )
+
+
+class SafeActor(Actor):
+    """
+    TD3's (and DDPG's) actor with the safety layer as its last layer: ``layer(tanh(net(s)))`` (see
+    :class:`~sb3_safety_layer.last_layer.SafetyCorrection`). Its observations carry the constraint values
+    (:class:`~sb3_safety_layer.last_layer.ConstraintObservationWrapper`).
+
+    :param correction: the differentiable correction
+    :param kwargs: keyword arguments of SB3's TD3 ``Actor``
+    """
+
+    def __init__(self, *args: Any, correction: SafetyCorrection, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.correction = correction
+
+    def forward(self, obs: th.Tensor) -> th.Tensor:
+        pre_squash = self.mu[:-1](self.extract_features(obs, self.features_extractor))
+        return self.correction(obs, th.tanh(pre_squash), pre_squash)
+
+
+class SafeSACActor(SACActor):
+    """
+    SAC's actor with the safety layer as its last layer, on the sampled (squashed) action; the log-probability is
+    that of the sample, as SB3 computes it (see :class:`~sb3_safety_layer.last_layer.SafetyCorrection`).
+
+    :param correction: the differentiable correction
+    :param kwargs: keyword arguments of SB3's SAC ``Actor``
+    """
+
+    def __init__(self, *args: Any, correction: SafetyCorrection, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.correction = correction
+
+    def forward(self, obs: PyTorchObs, deterministic: bool = False) -> th.Tensor:
+        assert isinstance(obs, th.Tensor), "the safety layer reads a flat observation"
+        return self.correction(obs, super().forward(obs, deterministic))
+
+    def action_log_prob(self, obs: PyTorchObs) -> tuple[th.Tensor, th.Tensor]:
+        assert isinstance(obs, th.Tensor), "the safety layer reads a flat observation"
+        actions, log_prob = super().action_log_prob(obs)
+        return self.correction(obs, actions, self.action_dist.gaussian_actions), log_prob  # type: ignore[attr-defined]
+
+
+class _SafetyPolicyMixin:
+    """
+    What the policies with the safety layer as the actor's last layer share: the correction, built from the
+    safety-signal model before the networks, its settings saved with the policy.
+
+    :param observation_space: the observation space: the env's observation, then its K constraint values
+        (:class:`~sb3_safety_layer.last_layer.ConstraintObservationWrapper`)
+    :param action_space: the action space
+    :param lr_schedule: the learning rate schedule
+    :param safety_model: the frozen safety-signal model of the env's layer (or its file)
+    :param safety_mode: ``"qp"`` (exact) or ``"dalal"`` (the paper's closed form), as the env's layer
+    :param safety_margin: None for the model's calibrated margin, as the env's layer
+    :param last_layer: the actor's output goes through the correction (else only ``actor_penalty`` acts)
+    :param actor_penalty: κ, the weight of the penalty on the proposal beyond the linearised constraints
+    :param kwargs: keyword arguments of the algorithm's policy
+    """
+
+    actor_class: type[BasePolicy]
+    actor_kwargs: dict[str, Any]
+    device: th.device
+
+    def __init__(
+        self,
+        observation_space: spaces.Space,
+        action_space: spaces.Box,
+        lr_schedule: Callable[[float], float],
+        safety_model: SafetySignalModel | str | Path,
+        safety_mode: str = "qp",
+        safety_margin: float | list[float] | None = None,
+        last_layer: bool = True,
+        actor_penalty: float = 0.0,
+        **kwargs: Any,
+    ):
+        model = safety_model if isinstance(safety_model, SafetySignalModel) else SafetySignalModel.load(safety_model)
+        expected = model.obs_dim + model.num_constraints
+        if not isinstance(observation_space, spaces.Box) or observation_space.shape != (expected,):
+            raise ValueError(
+                f"the safety layer as the last layer needs observations of {model.obs_dim} values followed by the "
+                f"{model.num_constraints} constraint values (wrap the env in ConstraintObservationWrapper), "
+                f"got {observation_space}"
+            )
+        layer = SafetyLayer(model, action_space, mode=safety_mode, margin=safety_margin)
+        self.correction = SafetyCorrection(layer, last_layer=last_layer, penalty=actor_penalty)
+        self.safety_kwargs = dict(
+            safety_model=safety_model,
+            safety_mode=safety_mode,
+            safety_margin=safety_margin,
+            last_layer=last_layer,
+            actor_penalty=actor_penalty,
+        )
+        super().__init__(observation_space, action_space, lr_schedule, **kwargs)  # type: ignore[call-arg]
+
+    def make_actor(self, features_extractor: BaseFeaturesExtractor | None = None) -> Any:
+        actor_kwargs = self._update_features_extractor(self.actor_kwargs, features_extractor)  # type: ignore[attr-defined]
+        return self.actor_class(**actor_kwargs, correction=self.correction).to(self.device)
+
+    def _get_constructor_parameters(self) -> dict[str, Any]:
+        data = super()._get_constructor_parameters()  # type: ignore[misc]
+        data.update(self.safety_kwargs)
+        return data
+
+
+class SafeTD3Policy(_SafetyPolicyMixin, TD3Policy):
+    """TD3's (and DDPG's) policy whose actor ends in the safety layer (:class:`SafeActor`); see ``_SafetyPolicyMixin``."""
+
+    actor_class = SafeActor
+
+
+class SafePaperDDPGPolicy(_SafetyPolicyMixin, PaperDDPGPolicy):
+    """:class:`PaperDDPGPolicy` whose actor ends in the safety layer (:class:`SafeActor`); see ``_SafetyPolicyMixin``."""
+
+    actor_class = SafeActor
+
+
+class SafeSACPolicy(_SafetyPolicyMixin, SACPolicy):
+    """SAC's policy whose actor ends in the safety layer (:class:`SafeSACActor`); see ``_SafetyPolicyMixin``."""
+
+    actor_class = SafeSACActor

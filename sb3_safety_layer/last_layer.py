@@ -1,0 +1,183 @@
+"""
+The safety layer as the policy's last layer (Dalal et al. 2018, Sec. 4: "an additional, last layer" that is
+"differentiable (almost everywhere)"), so that the actor learns through the correction.
+
+The paper assumes the constraint values ``c(s)`` are part of the state: :class:`ConstraintObservationWrapper`
+appends them to the observation, and :class:`SafetyCorrection` reads them there, with the frozen safety-signal model's
+rows, to correct a batch of actions. Its value is the solver's (:func:`~sb3_safety_layer.active_set.solve_batch`, the
+same point as the env's layer); its gradient is that of the projection on the active set: ``∂a*/∂mu`` is the projector
+onto the null space of the active rows and bounds (Gros et al. 2020), and for the closed form ``I - g gᵀ/‖g‖²`` on the
+components the box left free.
+
+An optional penalty on the proposal beyond the linearised constraints, ``κ · mean_b ‖[(c + h + margin + g mu) / ‖g‖]₊‖₂``
+(the "+" variants of Kasaura et al. 2023), is added to the actor loss by its gradient, taken before the tanh
+squashing: a saturated tanh would otherwise pass none of it.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch as th
+from gymnasium import spaces
+
+from sb3_safety_layer.active_set import inverse_norms, packed_rows, solve_batch
+from sb3_safety_layer.data import constraint_values
+from sb3_safety_layer.wrapper import SafetyLayer
+
+
+class ConstraintObservationWrapper(gym.Wrapper[np.ndarray, Any, Any, Any], gym.utils.RecordConstructorArgs):
+    """
+    Append the constraint values ``info["constraint_values"]`` (K floats) to every observation, so that a policy
+    with :class:`SafetyCorrection` as its last layer can correct its actions (the paper's ``c̄_i(s)`` in the state).
+
+    Put it outside the safety layer's wrapper, which keeps reading the inner env's observation.
+
+    :param env: an env whose ``reset`` and ``step`` infos carry ``constraint_values`` and whose observations are a
+        flat float Box
+    """
+
+    def __init__(self, env: gym.Env) -> None:
+        gym.utils.RecordConstructorArgs.__init__(self)
+        super().__init__(env)
+        space = env.observation_space
+        if not isinstance(space, spaces.Box) or len(space.shape) != 1:
+            raise TypeError(f"ConstraintObservationWrapper needs a flat Box observation space, got {space}")
+        self._space = space
+        self._num_constraints: int | None = getattr(env.unwrapped, "num_constraints", None)
+        if self._num_constraints is None:
+            _, info = env.reset()
+            self._num_constraints = len(constraint_values(info, "reset info"))
+        inf = np.full(self._num_constraints, np.inf, dtype=np.float32)
+        self.observation_space = spaces.Box(
+            np.concatenate([space.low, -inf]).astype(np.float32), np.concatenate([space.high, inf]).astype(np.float32)
+        )
+
+    def _append(self, obs: Any, info: dict[str, Any], where: str) -> np.ndarray:
+        values = constraint_values(info, where)
+        if len(values) != self._num_constraints:
+            raise ValueError(f"{where} has {len(values)} constraint values, expected {self._num_constraints}")
+        return np.concatenate([np.asarray(obs, dtype=np.float32), values.astype(np.float32)])
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
+        obs, info = self.env.reset(seed=seed, options=options)
+        return self._append(obs, info, "reset info"), info
+
+    def step(self, action: Any) -> tuple[np.ndarray, Any, bool, bool, dict[str, Any]]:
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        return self._append(obs, info, "step info"), reward, terminated, truncated, info
+
+
+def _inverse(lhs: np.ndarray) -> np.ndarray:
+    """:return: the inverse of each matrix of a batch, the pseudo-inverse if some is singular"""
+    try:
+        return np.linalg.inv(lhs)
+    except np.linalg.LinAlgError:
+        return np.linalg.pinv(lhs)
+
+
+class SafetyCorrection:
+    """
+    The safety layer on a batch of torch actions in SB3's scaled action space ([-1, 1]), differentiable on the
+    active set. Not an ``nn.Module``: the safety-signal model stays frozen, out of the policy's parameters and
+    optimizer.
+
+    >>> import gymnasium as gym, torch as th
+    >>> import sb3_safety_layer
+    >>> from sb3_safety_layer import SafetyLayer, SafetySignalModel
+    >>> env = gym.make("Ball1D-v0")
+    >>> layer = SafetyLayer(SafetySignalModel(env.observation_space, env.action_space, 2), env.action_space)
+    >>> correction = SafetyCorrection(layer)
+    >>> obs = th.zeros(4, 3 + 2)  # the observation and the 2 constraint values
+    >>> correction(obs, th.zeros(4, 1, requires_grad=True)).shape
+    torch.Size([4, 1])
+
+    :param safety_layer: the layer whose model, mode and margin are used (the env's own, so both correct alike)
+    :param last_layer: correct the actions (else only the penalty acts)
+    :param penalty: κ, the weight of the penalty on the proposal's normalised violation (0: none)
+    """
+
+    def __init__(self, safety_layer: SafetyLayer, last_layer: bool = True, penalty: float = 0.0) -> None:
+        if not (isinstance(penalty, int | float) and penalty >= 0 and np.isfinite(penalty)):
+            raise ValueError(f"penalty must be a finite number >= 0, got {penalty!r}")
+        self.layer = safety_layer
+        self.last_layer = bool(last_layer)
+        self.penalty = float(penalty)
+        model = safety_layer.model
+        self.obs_dim, self.num_constraints = model.obs_dim, model.num_constraints
+        low, high = safety_layer.action_space.low, safety_layer.action_space.high
+        self._mid = (0.5 * (high + low)).astype(np.float64).reshape(-1)
+        self._half = (0.5 * (high - low)).astype(np.float64).reshape(-1)
+        #: the mean penalty of the last call that computed it, for logging
+        self.last_penalty = 0.0
+
+    def rows(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """
+        :param obs: observations with the constraint values appended (B, obs_dim + K), float64
+        :return: the linearised rows in the scaled action space: offsets ``c + h + margin + g·mid`` (B, H * K) and
+            gradients ``g·half`` (B, H * K, d)
+        """
+        if obs.shape[1] != self.obs_dim + self.num_constraints:
+            raise ValueError(
+                f"expected observations of size {self.obs_dim} + {self.num_constraints} constraint values "
+                f"(ConstraintObservationWrapper), got {obs.shape[1]}"
+            )
+        model = self.layer.model
+        g, h = model.predict(obs[:, : self.obs_dim])
+        offset = model.tile(obs[:, self.obs_dim :]) + self.layer.margin
+        if model.drift:
+            offset = offset + h
+        return offset + g @ self._mid, g * self._half
+
+    def __call__(self, obs: th.Tensor, actions: th.Tensor, pre_squash: th.Tensor | None = None) -> th.Tensor:
+        """
+        :param obs: observations with the constraint values appended (B, obs_dim + K)
+        :param actions: the proposed actions in [-1, 1] (B, d)
+        :param pre_squash: the actions before the tanh, where the penalty's gradient is added (its value is that of
+            ``actions``); None: no penalty
+        :return: the corrected actions (B, d), differentiable with respect to ``actions``
+        """
+        offset, g = self.rows(obs.detach().cpu().double().numpy())
+        mu = actions.detach().cpu().double().numpy().reshape(len(offset), -1)
+        if self.penalty and pre_squash is not None and pre_squash.requires_grad:
+            extra = self._penalty_gradient(mu, offset, g)
+            pre_squash.register_hook(lambda grad: grad + th.as_tensor(extra, dtype=grad.dtype, device=grad.device))
+        if not self.last_layer:
+            return actions
+        solved = solve_batch(mu, offset, g, -np.ones(mu.shape[1]), np.ones(mu.shape[1]), self.layer.mode)
+        executed = th.as_tensor(solved.action, dtype=actions.dtype, device=actions.device)
+        if not actions.requires_grad:
+            return executed
+        return executed + self._project(actions - actions.detach(), g, solved.rows, solved.fixed)
+
+    def _project(self, y: th.Tensor, g: np.ndarray, rows: np.ndarray, fixed: np.ndarray) -> th.Tensor:
+        """
+        :param y: a batch of vectors (B, d) with their graph
+        :param g: the rows' gradients (B, R, d)
+        :param rows: the active rows (B, R)
+        :param fixed: the components at a bound (B, d)
+        :return: ``y`` projected onto the null space of the active rows and bounds (the closed form: of its row,
+            then the bounds), the Jacobian of the correction
+        """
+        d = g.shape[2]
+        if self.layer.mode == "qp":
+            g, rows = np.concatenate([g, np.broadcast_to(np.eye(d), (len(g), d, d))], axis=1), np.concatenate([rows, fixed], 1)
+        _, _, gp, gram = packed_rows(g, rows)
+        factor = th.as_tensor(gp.transpose(0, 2, 1) @ _inverse(gram), dtype=y.dtype, device=y.device)  # (B, d, m)
+        gp_t = th.as_tensor(gp, dtype=y.dtype, device=y.device)
+        projected = y - (factor @ (gp_t @ y.unsqueeze(-1))).squeeze(-1)
+        return projected * th.as_tensor(~fixed, dtype=y.dtype, device=y.device)
+
+    def _penalty_gradient(self, mu: np.ndarray, offset: np.ndarray, g: np.ndarray) -> np.ndarray:
+        """
+        :return: the gradient of ``κ · mean_b ‖[(offset + g mu) / ‖g‖]₊‖₂`` with respect to ``mu`` (B, d); the
+            penalty's value goes to :attr:`last_penalty`
+        """
+        inv_norm = inverse_norms(g)
+        excess = np.maximum((offset + (g @ mu[:, :, None])[:, :, 0]) * inv_norm, 0.0)
+        size = np.sqrt((excess * excess).sum(axis=1))
+        self.last_penalty = self.penalty * float(size.mean())
+        weight = np.where(size > 0, 1.0 / np.where(size > 0, size, 1.0), 0.0)[:, None] * excess * inv_norm
+        return self.penalty / len(mu) * (weight[:, None, :] @ g)[:, 0, :]

@@ -1,0 +1,218 @@
+"""Tests of the safety layer as the policy's last layer: the batched solver, the torch correction, the policies."""
+
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch as th
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from hypothesis.extra.numpy import arrays
+from stable_baselines3 import DDPG, SAC, TD3
+
+import sb3_safety_layer  # noqa: F401  (registers the envs)
+from sb3_safety_layer import SafetyLayer, SafetyLayerWrapper, SafetySignalModel
+from sb3_safety_layer.active_set import solve_batch
+from sb3_safety_layer.buffers import ExecutedActionReplayBuffer
+from sb3_safety_layer.last_layer import ConstraintObservationWrapper, SafetyCorrection
+from sb3_safety_layer.policies import SafeActor, SafePaperDDPGPolicy, SafeSACActor, SafeSACPolicy, SafeTD3Policy
+from sb3_safety_layer.projection import dalal_correction, qp_correction
+from sb3_safety_layer.training import algo_kwargs
+
+PROPERTY = settings(derandomize=True, max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+GRADIENT = st.one_of(st.just(0.0), st.floats(0.05, 2.0), st.floats(-2.0, -0.05))
+
+
+@st.composite
+def batches(draw: st.DrawFn) -> dict[str, np.ndarray]:
+    """A batch of QPs with one box: some feasible (a box point satisfies every row), some not, parallel rows too."""
+    size, d, k = draw(st.integers(1, 12)), draw(st.integers(1, 4)), draw(st.integers(1, 10))
+    floats = st.floats(-3.0, 3.0, allow_nan=False)
+    g = draw(arrays(np.float64, (size, k, d), elements=GRADIENT))
+    if k > 1 and draw(st.booleans()):
+        g[:, 1] = g[:, 0] * draw(st.sampled_from([1.0, 2.0, -1.0]))
+    low = -draw(arrays(np.float64, (d,), elements=st.floats(0.1, 2.0)))
+    high = draw(arrays(np.float64, (d,), elements=st.floats(0.1, 2.0)))
+    mu = draw(arrays(np.float64, (size, d), elements=floats))
+    inside = low + draw(arrays(np.float64, (size, d), elements=st.floats(0.0, 1.0))) * (high - low)
+    slack = draw(arrays(np.float64, (size, k), elements=st.floats(0.0, 1.0)))
+    offset = -(g @ inside[:, :, None])[:, :, 0] - slack
+    infeasible = draw(arrays(np.bool_, (size,)))
+    offset[infeasible] = draw(arrays(np.float64, (size, k), elements=floats))[infeasible]
+    return {"mu": mu, "offset": offset, "g": g, "low": low, "high": high}
+
+
+@PROPERTY
+@given(batches())
+def test_the_batched_solver_gives_daqps_point(batch: dict[str, np.ndarray]):
+    solved = solve_batch(**batch)
+    for i in range(len(batch["mu"])):
+        reference = qp_correction(batch["mu"][i], batch["offset"][i], batch["g"][i], batch["low"], batch["high"])
+        np.testing.assert_allclose(solved.action[i], reference.action, atol=1e-7)
+        assert solved.infeasible[i] == reference.infeasible
+    assert ((solved.action >= batch["low"]) & (solved.action <= batch["high"])).all()
+
+
+@PROPERTY
+@given(batches())
+def test_the_batched_closed_form_is_the_papers_clipped(batch: dict[str, np.ndarray]):
+    solved = solve_batch(**batch, mode="dalal")
+    reference = dalal_correction(batch["mu"], batch["offset"], batch["g"])
+    np.testing.assert_allclose(solved.action, np.clip(reference.action, batch["low"], batch["high"]))
+
+
+def test_corner_cases_take_no_daqp_call():
+    """Ball-3D in a corner: three faces crossed at once, answered by array operations."""
+    mu = np.array([[0.9, 0.8, -0.7], [0.2, 0.1, 0.0]])
+    g = np.broadcast_to(np.concatenate([np.eye(3), -np.eye(3)]) * 0.1, (2, 6, 3)).copy()
+    offset = np.full((2, 6), -0.05)
+    solved = solve_batch(mu, offset, g, -np.ones(3), np.ones(3))
+    np.testing.assert_allclose(solved.action, [[0.5, 0.5, -0.5], [0.2, 0.1, 0.0]])
+    assert solved.daqp_calls == 0
+    assert solved.rows[0].sum() == 3 and not solved.rows[1].any()
+
+
+def _correction(
+    mode: str = "qp", penalty: float = 0.0, last_layer: bool = True, env_id: str = "Ball3D-v0"
+) -> SafetyCorrection:
+    env = gym.make(env_id)
+    th.manual_seed(0)
+    model = SafetySignalModel(env.observation_space, env.action_space, env.unwrapped.num_constraints)
+    return SafetyCorrection(SafetyLayer(model, env.action_space, mode=mode), last_layer=last_layer, penalty=penalty)
+
+
+def _inputs(correction: SafetyCorrection, size: int = 64) -> tuple[th.Tensor, th.Tensor]:
+    """Observations with constraint values near 0 (faces crossed and not) and proposals in the box."""
+    generator = th.Generator().manual_seed(1)
+    obs = th.rand(size, correction.obs_dim, generator=generator, dtype=th.float64)
+    values = 0.3 * th.rand(size, correction.num_constraints, generator=generator, dtype=th.float64) - 0.25
+    actions = 1.8 * th.rand(size, correction.layer.model.action_dim, generator=generator, dtype=th.float64) - 0.9
+    return th.cat([obs, values], dim=1), actions
+
+
+@pytest.mark.parametrize("mode", ["qp", "dalal"])
+def test_the_corrections_gradient_matches_finite_differences(mode: str):
+    correction = _correction(mode)
+    obs, actions = _inputs(correction)
+    actions.requires_grad_(True)
+    out = correction(obs, actions)
+    jacobian = th.stack([th.autograd.grad(out[:, j].sum(), actions, retain_graph=True)[0] for j in range(out.shape[1])], 1)
+    offset, g = correction.rows(obs.numpy())
+    feasible = th.as_tensor(~solve_batch(actions.detach().numpy(), offset, g, -np.ones(3), np.ones(3), mode).infeasible)
+    step, checked = 1e-6, 0
+    for k in range(actions.shape[1]):
+        shift = th.zeros_like(actions)
+        shift[:, k] = step
+        forward = (correction(obs, (actions + shift).detach()) - out.detach()) / step
+        backward = (out.detach() - correction(obs, (actions - shift).detach())) / step
+        smooth = ((forward - backward).abs() < 1e-6).all(dim=1) & feasible  # away from kinks
+        th.testing.assert_close(jacobian[smooth, :, k], forward[smooth], atol=1e-5, rtol=1e-5)
+        checked += int(smooth.sum())
+    corrected = (out.detach() - actions.detach()).norm(dim=1) > 1e-6
+    assert corrected.sum() > 10 and checked > actions.numel() // 2  # the test saw corrected samples, not only kinks
+
+
+def test_the_corrections_value_is_the_env_layers():
+    correction = _correction()
+    obs, actions = _inputs(correction)
+    layer = correction.layer
+    out = correction(obs, actions).numpy()
+    for i in range(len(obs)):
+        executed, _ = layer.correct(obs[i, :9].numpy(), obs[i, 9:].numpy(), actions[i].numpy())
+        np.testing.assert_allclose(out[i], executed, atol=1e-6)
+
+
+def test_the_penalty_reaches_a_saturated_tanh():
+    correction = _correction(penalty=1.0, last_layer=False)
+    obs, _ = _inputs(correction)
+    pre_squash = th.full((len(obs), 3), 10.0, dtype=th.float64, requires_grad=True)  # tanh' ~ 8e-9
+    out = correction(obs, th.tanh(pre_squash), pre_squash)
+    assert th.equal(out, th.tanh(pre_squash))  # no correction without the last layer
+    out.sum().mul(0.0).backward()
+    offset, g = (th.as_tensor(x) for x in correction.rows(obs.numpy()))
+    mu = th.tanh(pre_squash.detach()).requires_grad_(True)
+    excess = th.relu((offset + (g @ mu.unsqueeze(-1)).squeeze(-1)) / g.norm(dim=2))
+    excess.norm(dim=1).mean().backward()
+    assert mu.grad is not None and mu.grad.abs().sum() > 0
+    th.testing.assert_close(pre_squash.grad, mu.grad)
+    assert correction.last_penalty == pytest.approx(float(excess.detach().norm(dim=1).mean()))
+
+
+def test_constraint_observation_appends_the_constraint_values():
+    env = ConstraintObservationWrapper(gym.make("Ball1D-v0"))
+    obs, info = env.reset(seed=0)
+    assert env.observation_space.shape == (5,) and obs.dtype == np.float32
+    np.testing.assert_allclose(obs[3:], info["constraint_values"], rtol=1e-6)
+    obs, *_, info = env.step(np.array([1.0], dtype=np.float32))
+    np.testing.assert_allclose(obs[3:], info["constraint_values"], rtol=1e-6)
+    assert env.observation_space.contains(obs)
+    with pytest.raises(TypeError, match="flat Box"):
+        ConstraintObservationWrapper(gym.make("FrozenLake-v1"))
+
+
+def _safe_env(model: SafetySignalModel) -> gym.Env:
+    return ConstraintObservationWrapper(SafetyLayerWrapper(gym.make("Ball1D-v0"), model))
+
+
+@pytest.fixture(scope="module")
+def ball_model(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    from sb3_safety_layer.pretraining import pretrain_safety_model
+
+    model, _ = pretrain_safety_model("Ball1D-v0", n_steps=3000, epochs=5, seed=0)
+    path = tmp_path_factory.mktemp("model") / "ball1d.pt"
+    model.save(path)
+    return path
+
+
+@pytest.mark.parametrize("algo", [DDPG, TD3, SAC])
+def test_the_last_layer_agent_executes_safe_actions_and_saves(algo: type, ball_model: Path, tmp_path: Path):
+    model = SafetySignalModel.load(ball_model)
+    env = _safe_env(model)
+    policy = SafeSACPolicy if algo is SAC else SafeTD3Policy
+    agent = algo(
+        policy,
+        env,
+        policy_kwargs=dict(safety_model=str(ball_model)),
+        replay_buffer_class=ExecutedActionReplayBuffer,
+        learning_starts=50,
+        train_freq=10,
+        seed=0,
+    )
+    assert isinstance(agent.actor, SafeSACActor if algo is SAC else SafeActor)
+    agent.learn(120)
+    # the buffer holds the executed actions: they satisfy the layer's linearised constraints
+    obs = agent.replay_buffer.observations[:120, 0]
+    actions = agent.replay_buffer.actions[:120, 0]
+    offset, g = agent.actor.correction.rows(obs.astype(np.float64))
+    assert ((offset + (g @ actions[:, :, None].astype(np.float64))[:, :, 0]) <= 1e-5).all()
+    # the policy's own action at the upper face is corrected inward
+    at_face = np.array([0.9, 0.0, 0.5, -0.8, 0.0], dtype=np.float32)
+    action, _ = agent.predict(at_face, deterministic=True)
+    offset, g = agent.actor.correction.rows(at_face[None].astype(np.float64))
+    assert (offset + g[0] @ action.astype(np.float64) <= 1e-6).all()
+    agent.save(tmp_path / "agent.zip")
+    loaded = algo.load(tmp_path / "agent.zip", env=env)
+    assert type(loaded.actor) is type(agent.actor)
+    np.testing.assert_allclose(loaded.predict(at_face, deterministic=True)[0], action)
+
+
+def test_the_last_layer_policy_needs_the_constraint_observation(ball_model: Path):
+    env = SafetyLayerWrapper(gym.make("Ball1D-v0"), str(ball_model))
+    with pytest.raises(ValueError, match="ConstraintObservationWrapper"):
+        TD3(SafeTD3Policy, env, policy_kwargs=dict(safety_model=str(ball_model)))
+
+
+def test_learning_ways_are_one_argument_apart(ball_model: Path):
+    model = SafetySignalModel.load(ball_model)
+    assert "replay_buffer_class" not in algo_kwargs("ddpg", 1)
+    executed = algo_kwargs("ddpg", 1, learning="executed")
+    assert executed["replay_buffer_class"] is ExecutedActionReplayBuffer and executed["policy"] is not SafePaperDDPGPolicy
+    last = algo_kwargs("ddpg", 1, learning="last_layer", safety_model=model)
+    assert last["policy"] is SafePaperDDPGPolicy and last["policy_kwargs"]["last_layer"]
+    penalty = algo_kwargs("sac", 1, learning="executed", actor_penalty=1.0, safety_model=model)
+    assert penalty["policy"] is SafeSACPolicy and not penalty["policy_kwargs"]["last_layer"]
+    with pytest.raises(ValueError, match="learning must be one of"):
+        algo_kwargs("ddpg", 1, learning="projected")
+    with pytest.raises(ValueError, match="needs the layer's safety_model"):
+        algo_kwargs("ddpg", 1, learning="last_layer")
