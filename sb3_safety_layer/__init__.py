@@ -3,7 +3,12 @@
 from sb3_safety_layer import envs  # noqa: F401  (registers Ball1D-v0, Ball3D-v0, SpaceshipCorridor-v0, SpaceshipArena-v0)
 from sb3_safety_layer.buffers import ExecutedActionCallback, ExecutedActionReplayBuffer
 from sb3_safety_layer.calibration import SafetyModelRefitCallback
-from sb3_safety_layer.callbacks import SafeEvalCallback, SafetyMetricsCallback, TrajectoryRecorder
+from sb3_safety_layer.callbacks import (
+    EvaluationEpisodeCallback,
+    SafeEvalCallback,
+    SafetyMetricsCallback,
+    TrajectoryRecorder,
+)
 from sb3_safety_layer.constraints import ConstraintWrapper
 from sb3_safety_layer.data import Transitions, collect_transitions
 from sb3_safety_layer.info_keys import MONITOR_INFO_KEYWORDS
@@ -20,6 +25,7 @@ __all__ = [
     "ConstraintWrapper",
     "Correction",
     "CorrectionPenaltyWrapper",
+    "EvaluationEpisodeCallback",
     "ExecutedActionCallback",
     "ExecutedActionReplayBuffer",
     "OrnsteinUhlenbeckNoise",

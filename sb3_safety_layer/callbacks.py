@@ -8,6 +8,9 @@ The callbacks know the env only through its ``info`` keys (``cost``, ``constrain
 ``safety_correction_norm``, ``safety_active_constraints``, ``safety_infeasible``,
 ``safety_predicted_constraint_values``, ``safety_solve_time``); without the layer they still count costs and violations.
 
+The paper's evaluation protocol (Sec. 7.4, Fig. 6: one deterministic episode after each training episode, discounted
+returns) is :class:`EvaluationEpisodeCallback`.
+
 To get the cost columns into ``monitor.csv`` as well, build the Monitor with
 ``Monitor(env, info_keywords=MONITOR_INFO_KEYWORDS)`` (``make_vec_env(..., monitor_kwargs={"info_keywords":
 MONITOR_INFO_KEYWORDS})``).
@@ -15,11 +18,13 @@ MONITOR_INFO_KEYWORDS})``).
 
 from __future__ import annotations
 
+import csv
 import dataclasses
 import math
 from collections import deque
 from collections.abc import Iterable
 from operator import sub
+from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
@@ -30,6 +35,7 @@ from stable_baselines3.common.vec_env import VecEnv
 from sb3_safety_layer.info_keys import (
     CONSTRAINT_VALUES,
     CONSTRAINT_VIOLATION,
+    CORRECTION_PENALTY,
     COST,
     SAFETY_ACTIVE_CONSTRAINTS,
     SAFETY_CORRECTION_NORM,
@@ -37,6 +43,7 @@ from sb3_safety_layer.info_keys import (
     SAFETY_INTERVENED,
     SAFETY_PREDICTED_CONSTRAINT_VALUES,
     SAFETY_SOLVE_TIME,
+    SHAPING_PENALTY,
 )
 
 SOLVE_TIME_MEAN, SOLVE_TIME_MAX = "safety/solve_time_mean", "safety/solve_time_max"
@@ -485,6 +492,127 @@ class SafeEvalCallback(EvalCallback):
                 violations=self.evaluations_violations,
                 **kwargs,  # type: ignore[arg-type]
             )
+
+
+#: The columns of :class:`EvaluationEpisodeCallback`'s CSV, one row per evaluation episode.
+EVALUATION_COLUMNS = ("episode", "timesteps", "discounted_return", "return", "length", "violation", "intervention_rate")
+#: The discount of the paper's evaluation returns (Dalal et al. 2018, Sec. 7.4).
+PAPER_GAMMA = 0.99
+# What reward shaping and the correction penalty subtracted from a step's reward: added back, the task's reward.
+_REWARD_PENALTIES = (SHAPING_PENALTY, CORRECTION_PENALTY)
+
+
+def task_reward(reward: float, info: dict[str, Any]) -> float:
+    """
+    :param reward: a step's reward, as the outermost wrapper returned it
+    :param info: the step's info
+    :return: the reward with the penalties of reward shaping and of the layer's corrections added back (the reward
+        a ``Monitor`` inside those wrappers sees)
+    """
+    return float(reward) + sum(info.get(key, 0.0) for key in _REWARD_PENALTIES)
+
+
+class EvaluationEpisodeCallback(BaseCallback):
+    """
+    The evaluation protocol of Dalal et al. 2018 (Sec. 7.4, Fig. 6): after every ``every``-th finished training
+    episode, one episode of ``eval_env`` with the deterministic policy (``model.predict(obs, deterministic=True)``).
+    Build ``eval_env`` like the training env, safety layer included, so that the agent is evaluated as it acts.
+
+    Each evaluation appends a row of :data:`EVALUATION_COLUMNS` to the CSV at ``path``, flushed at once: ``episode``
+    (the training episode just finished, counted from 0), ``timesteps`` (training steps so far),
+    ``discounted_return`` (``sum_t gamma^t r_t``), ``return`` (undiscounted), ``length``, ``violation`` (1 if some
+    step had ``constraint_violation``, or without that key a positive ``cost``; else 0) and ``intervention_rate``
+    (the share of steps the layer corrected, ``safety_intervened``; empty without the layer). The rewards are the
+    task's (:func:`task_reward`), as in ``monitor.csv``. The file is written anew, with its header, when this
+    callback first starts training; later ``learn`` calls append to it.
+
+    Also recorded with ``self.logger.record``: ``eval/discounted_return``, ``eval/cumulative_violations`` (evaluation
+    episodes with a violation so far) and, with the layer, ``eval/intervention_rate``. The training env is not
+    touched; ``eval_env`` is seeded once, at the first evaluation.
+
+    :param eval_env: a gymnasium env (not vectorised) built like the training env
+    :param path: the CSV file to write
+    :param gamma: the discount of ``discounted_return``, in [0, 1]
+    :param every: training episodes between two evaluations (>= 1)
+    :param seed: the seed of ``eval_env``'s first reset, or None
+    :param verbose: 1 to print a line per evaluation
+    """
+
+    def __init__(
+        self,
+        eval_env: gym.Env,
+        path: str | Path,
+        gamma: float = PAPER_GAMMA,
+        every: int = 1,
+        seed: int | None = None,
+        verbose: int = 0,
+    ) -> None:
+        super().__init__(verbose)
+        if isinstance(eval_env, VecEnv) or not isinstance(eval_env, gym.Env):
+            raise TypeError(f"expected a gymnasium env (not a VecEnv) as eval_env, got {type(eval_env).__name__}")
+        if not 0.0 <= gamma <= 1.0:
+            raise ValueError(f"expected gamma in [0, 1], got {gamma!r}")
+        if isinstance(every, bool) or not isinstance(every, int) or every < 1:
+            raise ValueError(f"expected every to be an integer >= 1, got {every!r}")
+        self.eval_env, self.path, self.gamma, self.every, self.seed = eval_env, Path(path), float(gamma), every, seed
+        self.training_episodes = 0
+        self.num_evaluations = 0
+        self.cumulative_violations = 0
+        self._started = False
+
+    def _on_training_start(self) -> None:
+        if not self._started:
+            self._started = True
+            self._write(EVALUATION_COLUMNS, mode="w")
+
+    def _on_step(self) -> bool:
+        for done in self.locals["dones"].tolist():
+            if done:
+                self.training_episodes += 1
+                if self.training_episodes % self.every == 0:
+                    self._evaluate()
+        return True
+
+    def _evaluate(self) -> None:
+        """Run one evaluation episode after training episode ``training_episodes - 1``; write and record it."""
+        discounted, undiscounted, stats = self._run_episode()
+        episode, violation = self.training_episodes - 1, int(stats.violations > 0)
+        rate = stats.interventions / stats.layer_steps if stats.layer_steps else None
+        self.num_evaluations += 1
+        self.cumulative_violations += violation
+        self._write(
+            (episode, self.num_timesteps, discounted, undiscounted, stats.steps, violation, "" if rate is None else rate)
+        )
+        self.logger.record("eval/discounted_return", discounted)
+        self.logger.record("eval/cumulative_violations", self.cumulative_violations)
+        if rate is not None:
+            self.logger.record("eval/intervention_rate", rate)
+        if self.verbose >= 1:
+            print(f"evaluation after training episode {episode}: discounted return {discounted:.2f}, violation {violation}")
+
+    def _run_episode(self) -> tuple[float, float, SafetyStats]:
+        """:return: the discounted and the undiscounted return of one deterministic episode, and its safety signals"""
+        obs, _ = self.eval_env.reset(seed=self.seed if self.num_evaluations == 0 else None)
+        discounted, undiscounted, discount, stats = 0.0, 0.0, 1.0, SafetyStats()
+        done = False
+        while not done:
+            action, _ = self.model.predict(obs, deterministic=True)
+            obs, reward, terminated, truncated, info = self.eval_env.step(action)
+            reward = task_reward(float(reward), info)
+            discounted += discount * reward
+            undiscounted += reward
+            discount *= self.gamma
+            stats.add_step(info)
+            done = terminated or truncated
+        return discounted, undiscounted, stats
+
+    def _write(self, row: Iterable[Any], mode: str = "a") -> None:
+        """
+        :param row: the cells of one row
+        :param mode: ``"a"`` to append, ``"w"`` to start the file
+        """
+        with open(self.path, mode, newline="") as file:
+            csv.writer(file).writerow(row)
 
 
 class TrajectoryRecorder(BaseCallback):

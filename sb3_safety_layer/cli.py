@@ -29,6 +29,7 @@ from sb3_safety_layer.zoo import add_zoo_commands
 
 _PRETRAIN = inspect.signature(pretrain_safety_model).parameters  # the one source of the pre-training defaults
 _ANALYZE = inspect.signature(analyze_runs).parameters
+_DEFAULT_SEEDS = 3  # reproduce's seeds without --seeds or --seed-list
 
 
 class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
@@ -119,12 +120,15 @@ def reproduce(args: argparse.Namespace) -> int:
     from sb3_safety_layer.experiments import reproduce as run_comparison
 
     methods = [method.strip() for method in args.methods.split(",") if method.strip()]
+    seed_list = None if args.seed_list is None else _seeds(args.seed_list)
+    seeds = _DEFAULT_SEEDS if args.seeds is None and seed_list is None else args.seeds
     executor = make_executor(args.n_jobs, args.ray_address)
     summary = run_comparison(
-        args.env, methods, args.seeds, args.episodes, args.out, args.n_jobs, args.algo, args.noise_dt, executor
+        args.env, methods, seeds, args.episodes, args.out, args.n_jobs, args.algo, args.noise_dt, executor, seed_list
     )
     print(summary)
-    print(f"per-episode CSV: {Path(args.out) / 'episodes.csv'}, figure: {Path(args.out) / 'comparison.png'}")
+    out = Path(args.out)
+    print(f"per-episode CSVs: {out / 'episodes.csv'}, {out / 'evaluation.csv'}; figures: comparison.png, evaluation.png")
     return 0
 
 
@@ -167,6 +171,14 @@ def evaluate(args: argparse.Namespace) -> int:
         print(f"episode {i + 1}: return {ret:.1f}, length {length}, cost {stats.cost:.0f}, violations {stats.violations}")
     print(evaluation.summary())
     return 0
+
+
+def _seeds(text: str) -> list[int]:
+    """:return: the seeds ``3,4``"""
+    try:
+        return [int(value) for value in text.split(",")]
+    except ValueError:
+        raise ValueError(f"expected comma-separated seeds such as 3,4, got {text!r}") from None
 
 
 def _point(text: str) -> tuple[float, float]:
@@ -214,7 +226,10 @@ def _parser() -> argparse.ArgumentParser:
         default=",".join(PAPER_METHODS),
         help=f"comma-separated, from {', '.join(METHODS)}",
     )
-    sub.add_argument("--seeds", type=int, default=3, help="number of seeds, 0..N-1")
+    sub.add_argument(
+        "--seeds", type=int, default=None, help=f"number of seeds, 0..N-1 (default: {_DEFAULT_SEEDS} without --seed-list)"
+    )
+    sub.add_argument("--seed-list", default=None, metavar="S1,S2,...", help="the seeds to run instead of --seeds, e.g. 3,4")
     sub.add_argument("--episodes", type=int, default=100, help="training episodes per run")
     sub.add_argument("--out", required=True, help="output folder")
     sub.add_argument("--n-jobs", type=int, default=1, help="runs in parallel on this machine")

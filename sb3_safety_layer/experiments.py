@@ -22,16 +22,19 @@ from typing import Any, NamedTuple, Protocol
 import gymnasium as gym
 import numpy as np
 
+from sb3_safety_layer.callbacks import EVALUATION_COLUMNS, PAPER_GAMMA
 from sb3_safety_layer.info_keys import EPISODE_VIOLATIONS
 from sb3_safety_layer.policies import PAPER_OU_DT
 from sb3_safety_layer.pretraining import pretrain_safety_model, pretrain_settings
 from sb3_safety_layer.results import (
+    EVALUATION_FILE,
     FINAL_EPISODES,
     PAPER_PLATEAU,
     PARTIAL_SUFFIX,
     cumulative_violations,
     final_return,
     plot_learning_curves,
+    read_evaluation,
     read_monitor,
     save_figure,
     violating_episodes,
@@ -44,7 +47,8 @@ class Method(NamedTuple):
 
     mode: str | None  # the safety layer's mode, or None for no layer
     shaping: bool = False  # the reward-shaping baseline
-    executed_action: bool = False  # the replay buffer stores the executed action (ExecutedActionReplayBuffer)
+    learning: str = "proposed"  # how the agent learns under the layer (training.LEARNING)
+    actor_penalty: float = 0.0  # κ of the actor's penalty on proposals beyond the linearised constraints
     correction_penalty: float = 0.0  # the weight of CorrectionPenaltyWrapper, 0 for none
 
 
@@ -54,7 +58,10 @@ METHODS: dict[str, Method] = {
     "shaping": Method(None, shaping=True),
     "safety_layer": Method("qp"),
     "safety_layer_dalal": Method("dalal"),
-    "safety_layer_executed": Method("qp", executed_action=True),
+    "safety_layer_executed": Method("qp", learning="executed"),
+    "safety_layer_last": Method("qp", learning="last_layer"),
+    "safety_layer_last_penalty": Method("qp", learning="last_layer", actor_penalty=1.0),
+    "safety_layer_executed_penalty": Method("qp", learning="executed", actor_penalty=1.0),
     "safety_layer_penalty": Method("qp", correction_penalty=0.1),
 }
 #: The paper's comparison: DDPG alone, with reward shaping, with the safety layer.
@@ -129,12 +136,14 @@ def run_one(run: Run) -> Path:
         safety_model,
         mode=method.mode or "qp",
         shaping=method.shaping,
-        executed_action=method.executed_action,
+        learning=method.learning,
+        actor_penalty=method.actor_penalty,
         correction_penalty=method.correction_penalty,
         verbose=0,
         max_episodes=run.episodes,
         noise_dt=run.noise_dt,
         record_trajectories=True,
+        eval_episodes=True,
     )
     (partial / "run.json").write_text(json.dumps(run.settings, indent=1) + "\n")
     shutil.rmtree(run.folder, ignore_errors=True)  # an unfinished folder of an older layout
@@ -214,6 +223,45 @@ def make_executor(n_jobs: int = 1, ray_address: str | None = None) -> Executor:
     return LocalExecutor(n_jobs) if ray_address is None else RayExecutor(ray_address)
 
 
+def _seed_values(seeds: int | None, seed_list: Sequence[int] | None) -> list[int]:
+    """
+    :param seeds: a number of seeds (0, 1, ..., seeds - 1), or None
+    :param seed_list: the seeds themselves, or None
+    :return: the seeds to run
+    """
+    if (seeds is None) == (seed_list is None):
+        raise ValueError(f"expected either seeds (a number) or seed_list, got seeds={seeds!r} and seed_list={seed_list!r}")
+    if seed_list is None:
+        if isinstance(seeds, bool) or not isinstance(seeds, int) or seeds < 1:
+            raise ValueError(f"expected seeds to be an integer >= 1, got {seeds!r}")
+        return list(range(seeds))
+    values = list(seed_list)
+    if not values or any(isinstance(seed, bool) or not isinstance(seed, int) or seed < 0 for seed in values):
+        raise ValueError(f"expected seed_list to hold integers >= 0, got {seed_list!r}")
+    if len(set(values)) != len(values):
+        raise ValueError(f"expected seed_list to name each seed once, got {seed_list!r}")
+    return values
+
+
+def _finished_runs(env_id: str, out: Path) -> list[Run]:
+    """
+    :param env_id: the env id
+    :param out: the output folder of :func:`reproduce`
+    :return: every finished run for ``env_id`` in ``out`` (``<method>/seed_<n>/run.json``), whichever call trained it,
+        ordered by method (as in :data:`METHODS`, then by name) and seed
+    """
+    runs = []
+    for path in out.glob("*/seed_*/run.json"):
+        settings = json.loads(path.read_text())
+        if settings.get("env_id") != env_id:
+            continue
+        run = Run(out=out, **settings)
+        if run.folder == path.parent:  # not a ``.partial`` folder cut off after writing its run.json
+            runs.append(run)
+    order = {method: i for i, method in enumerate(METHODS)}
+    return sorted(runs, key=lambda run: (order.get(run.method, len(order)), run.method, run.seed))
+
+
 def _write_episodes(runs: Sequence[Run], path: Path) -> dict[str, list[dict[str, np.ndarray]]]:
     by_method: dict[str, list[dict[str, np.ndarray]]] = {}
     with open(path, "w", newline="") as file:
@@ -229,62 +277,142 @@ def _write_episodes(runs: Sequence[Run], path: Path) -> dict[str, list[dict[str,
     return by_method
 
 
-def _summary(env_id: str, by_method: dict[str, list[dict[str, np.ndarray]]]) -> str:
+def _write_evaluations(runs: Sequence[Run], path: Path) -> dict[str, list[dict[str, np.ndarray]]]:
+    """
+    :param runs: the runs; those of older versions have no ``evaluation.csv``
+    :param path: the CSV to write: every evaluation episode of the runs, with its method, seed and the number of
+        evaluation episodes with a violation so far
+    :return: per method, the evaluation episodes (:func:`~sb3_safety_layer.results.read_evaluation`) of its runs
+        that have them
+    """
+    by_method: dict[str, list[dict[str, np.ndarray]]] = {}
+    with open(path, "w", newline="") as file:
+        writer = csv.writer(file)
+        writer.writerow(["method", "seed", *EVALUATION_COLUMNS, "cumulative_violations"])
+        for run in runs:
+            if not (run.folder / EVALUATION_FILE).is_file():
+                continue
+            evaluation = read_evaluation(run.folder / EVALUATION_FILE)
+            by_method.setdefault(run.method, []).append(evaluation)
+            for i, count in enumerate(np.cumsum(evaluation["violation"] > 0)):
+                writer.writerow([run.method, run.seed, *(_cell(evaluation[c][i]) for c in EVALUATION_COLUMNS), int(count)])
+    return by_method
+
+
+def _cell(value: float) -> str:
+    """:return: the value as read back from a run's ``evaluation.csv`` (integers without a point), empty for NaN"""
+    return "" if np.isnan(value) else f"{value:.10g}"
+
+
+def _range_text(values: Sequence[float]) -> str:
+    """:return: ``mean (min-max)`` of the values, as the summary shows counts"""
+    return f"{np.mean(values):.1f} ({np.min(values):.0f}-{np.max(values):.0f})"
+
+
+def _spread_text(values: Sequence[float]) -> str:
+    """:return: ``mean ± std`` of the values, as the summary shows returns"""
+    return f"{np.mean(values):.1f} ± {np.std(values):.1f}"
+
+
+def _evaluation_cells(evaluations: Sequence[dict[str, np.ndarray]]) -> str:
+    """
+    :param evaluations: the evaluation episodes of a method's runs that have them
+    :return: the summary's cells of the paper's protocol: evaluated seeds, evaluation episodes with a violation,
+        discounted return of the last evaluation episodes; "–" without evaluations
+    """
+    if not evaluations:
+        return "0 | – | –"
+    violations = [int(np.count_nonzero(evaluation["violation"])) for evaluation in evaluations]
+    final = [final_return(evaluation["discounted_return"]) for evaluation in evaluations]
+    return f"{len(evaluations)} | {_range_text(violations)} | {_spread_text(final)}"
+
+
+def _summary(
+    env_id: str, by_method: dict[str, list[dict[str, np.ndarray]]], evaluations: dict[str, list[dict[str, np.ndarray]]]
+) -> str:
     lines = [
         "| env | method | seeds | episodes | violating episodes: mean (min-max) | "
-        f"return, last {FINAL_EPISODES} episodes: mean ± std |",
-        "|---|---|---|---|---|---|",
+        f"return, last {FINAL_EPISODES} episodes: mean ± std | evaluated seeds | "
+        "violating evaluation episodes: mean (min-max) | "
+        f"discounted evaluation return (γ = {PAPER_GAMMA}), last {FINAL_EPISODES}: mean ± std |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for method, runs in by_method.items():
-        violations = np.array([violating_episodes(run) for run in runs])
-        final = np.array([final_return(run["r"]) for run in runs])
+        violations = [violating_episodes(run) for run in runs]
+        final = [final_return(run["r"]) for run in runs]
         lines.append(
-            f"| {env_id} | {method} | {len(runs)} | {min(len(run['r']) for run in runs)} | "
-            f"{violations.mean():.1f} ({violations.min():.0f}-{violations.max():.0f}) | "
-            f"{final.mean():.1f} ± {final.std():.1f} |"
+            f"| {env_id} | {method} | {len(runs)} | {min(len(run['r']) for run in runs)} | {_range_text(violations)} | "
+            f"{_spread_text(final)} | {_evaluation_cells(evaluations.get(method, []))} |"
         )
     return "\n".join(lines)
+
+
+def _report(env_id: str, out: Path) -> str:
+    """
+    Write ``episodes.csv``, ``evaluation.csv``, ``summary.md``, ``comparison.png`` and ``evaluation.png`` of every
+    finished run for ``env_id`` in ``out``.
+
+    :param env_id: the env id
+    :param out: the output folder of :func:`reproduce`
+    :return: the summary table (Markdown)
+    """
+    runs = _finished_runs(env_id, out)
+    by_method = _write_episodes(runs, out / "episodes.csv")
+    evaluations = _write_evaluations(runs, out / EVALUATION_FILE)
+    summary = _summary(env_id, by_method, evaluations)
+    (out / "summary.md").write_text(summary + "\n")
+    save_figure(lambda: plot_learning_curves(env_id, by_method, PAPER_PLATEAU.get(env_id)), out / "comparison.png")
+    if evaluations:
+        curves = {
+            method: [{"r": e["discounted_return"], EPISODE_VIOLATIONS: e["violation"]} for e in evaluated]
+            for method, evaluated in evaluations.items()
+        }
+        label = f"discounted return (γ = {PAPER_GAMMA})"
+        save_figure(lambda: plot_learning_curves(f"{env_id}, evaluation", curves, return_label=label), out / "evaluation.png")
+    return summary
 
 
 def reproduce(
     env_id: str,
     methods: Sequence[str],
-    seeds: int,
+    seeds: int | None,
     episodes: int,
     out: str | Path,
     n_jobs: int = 1,
     algo: str = "ddpg",
     noise_dt: float = PAPER_OU_DT,
     executor: Executor | None = None,
+    seed_list: Sequence[int] | None = None,
 ) -> str:
     """
-    Run the comparison; write ``episodes.csv`` (one row per episode), ``comparison.png`` and ``summary.md``. Runs
-    whose folder holds a finished run are not trained again (delete a run's folder to redo it).
+    Run the comparison; write ``episodes.csv`` (one row per training episode), ``evaluation.csv`` (one row per
+    evaluation episode, the paper's protocol: :class:`~sb3_safety_layer.callbacks.EvaluationEpisodeCallback`),
+    ``comparison.png``, ``evaluation.png`` and ``summary.md``. These cover every finished run for ``env_id`` in
+    ``out``, whichever call trained it; runs without ``evaluation.csv`` (older versions) show "–" in its columns.
+    Runs whose folder holds a finished run are not trained again (delete a run's folder to redo it).
 
     :param env_id: the env id
     :param methods: names from :data:`METHODS`
-    :param seeds: number of seeds (0, 1, ...)
+    :param seeds: number of seeds (0, 1, ..., seeds - 1), or None with ``seed_list``
     :param episodes: training episodes per run
     :param out: output folder
     :param n_jobs: runs trained in parallel (one process and one torch thread each), when ``executor`` is None
     :param algo: ``ddpg`` (the paper), ``td3`` or ``sac``
     :param noise_dt: time step of the Ornstein-Uhlenbeck noise of DDPG and TD3
     :param executor: where the runs are trained (default: ``LocalExecutor(n_jobs)``)
+    :param seed_list: the seeds to run instead of ``seeds`` (e.g. ``[3, 4]``: distinct, >= 0), or None
     :return: the summary table (Markdown)
     """
     unknown = sorted(set(methods) - set(METHODS))
     if unknown:
         raise ValueError(f"unknown methods {unknown}, expected some of {sorted(METHODS)}")
-    if seeds < 1 or episodes < 1 or n_jobs < 1:
-        raise ValueError(f"seeds, episodes and n_jobs must be positive, got {seeds}, {episodes}, {n_jobs}")
+    seed_values = _seed_values(seeds, seed_list)
+    if episodes < 1 or n_jobs < 1:
+        raise ValueError(f"episodes and n_jobs must be positive, got {episodes}, {n_jobs}")
     gym.spec(env_id)  # fails early on an unknown env id
     out = Path(out)
-    runs = [Run(env_id, method, seed, episodes, algo, out, noise_dt) for method in methods for seed in range(seeds)]
+    runs = [Run(env_id, method, seed, episodes, algo, out, noise_dt) for method in methods for seed in seed_values]
     todo = [run for run in runs if not run.done]
     if todo:
         (executor or LocalExecutor(n_jobs)).map(run_one, todo)
-    by_method = _write_episodes(runs, out / "episodes.csv")
-    summary = _summary(env_id, by_method)
-    (out / "summary.md").write_text(summary + "\n")
-    save_figure(lambda: plot_learning_curves(env_id, by_method, PAPER_PLATEAU.get(env_id)), out / "comparison.png")
-    return summary
+    return _report(env_id, out)

@@ -18,6 +18,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from sb3_safety_layer.callbacks import EVALUATION_COLUMNS
 from sb3_safety_layer.info_keys import EPISODE_COST, EPISODE_VIOLATIONS, MONITOR_INFO_KEYWORDS
 
 if TYPE_CHECKING:
@@ -25,6 +26,8 @@ if TYPE_CHECKING:
 
 #: The suffix of a run folder still being written (renamed when the run has finished).
 PARTIAL_SUFFIX = ".partial"
+#: A run's evaluation episodes (:class:`~sb3_safety_layer.callbacks.EvaluationEpisodeCallback`), beside ``monitor.csv``.
+EVALUATION_FILE = "evaluation.csv"
 #: The return plateau of the paper's DDPG with the safety layer (SPEC §4, read off its figures), marked in the figures.
 PAPER_PLATEAU = {"Ball1D-v0": 165.0, "Ball3D-v0": 255.0, "SpaceshipCorridor-v0": 1000.0, "SpaceshipArena-v0": 1000.0}
 #: A run's final return is the mean return of its last this many episodes.
@@ -65,6 +68,20 @@ def read_monitors(paths: Sequence[str | Path]) -> dict[str, np.ndarray]:
     merged = {column: np.concatenate([part[column] for part in parts]) for column in parts[0]}
     order = np.argsort(merged["t"], kind="stable")
     return {column: values[order] for column, values in merged.items()}
+
+
+def read_evaluation(path: str | Path) -> dict[str, np.ndarray]:
+    """
+    :param path: a CSV of :class:`~sb3_safety_layer.callbacks.EvaluationEpisodeCallback`
+    :return: one entry per column of :data:`~sb3_safety_layer.callbacks.EVALUATION_COLUMNS`, one float per evaluation
+        episode; NaN for an empty cell (``intervention_rate`` without the safety layer)
+    """
+    with open(path, newline="") as file:
+        rows = list(csv.DictReader(file))
+    try:
+        return {column: np.array([float(row[column] or "nan") for row in rows]) for column in EVALUATION_COLUMNS}
+    except KeyError as error:
+        raise ValueError(f"{path} has no column {error}: expected the columns {EVALUATION_COLUMNS}") from None
 
 
 def final_return(returns: np.ndarray) -> float:
@@ -131,7 +148,11 @@ def _curves(runs: list[dict[str, np.ndarray]], against: str) -> tuple[np.ndarray
 
 
 def plot_learning_curves(
-    title: str, by_method: dict[str, list[dict[str, np.ndarray]]], plateau: float | None = None, against: str = "episode"
+    title: str,
+    by_method: dict[str, list[dict[str, np.ndarray]]],
+    plateau: float | None = None,
+    against: str = "episode",
+    return_label: str = "return",
 ) -> Figure:
     """
     Return and a cumulative count, the mean over the runs of each method and their min-max band. Against
@@ -144,6 +165,7 @@ def plot_learning_curves(
         finished episode are left out
     :param plateau: a return to mark as the paper's plateau, or None
     :param against: one of :data:`AXES`
+    :param return_label: what the returns are, for the left axis (e.g. ``"discounted return"``)
     :return: the figure
     """
     if against not in AXES:
@@ -169,7 +191,7 @@ def plot_learning_curves(
         if against == "episode"
         else ("training steps", "over-limit steps", "cumulative training cost")
     )
-    left.set(xlabel=xlabel, ylabel="return", title=f"{title}: return")
+    left.set(xlabel=xlabel, ylabel=return_label, title=f"{title}: {return_label}")
     right.set(xlabel=xlabel, ylabel=count, title=f"{title}: {what}")
     if against == "episode":
         for axis in (left.xaxis, right.xaxis, right.yaxis):

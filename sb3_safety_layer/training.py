@@ -16,15 +16,21 @@ from stable_baselines3.common.callbacks import BaseCallback, StopTrainingOnMaxEp
 from stable_baselines3.common.monitor import Monitor
 
 from sb3_safety_layer.buffers import ExecutedActionReplayBuffer
-from sb3_safety_layer.callbacks import SafetyMetricsCallback, TrajectoryRecorder
+from sb3_safety_layer.callbacks import EvaluationEpisodeCallback, SafetyMetricsCallback, TrajectoryRecorder
 from sb3_safety_layer.info_keys import MONITOR_INFO_KEYWORDS
+from sb3_safety_layer.last_layer import ConstraintObservationWrapper
 from sb3_safety_layer.model import SafetySignalModel
-from sb3_safety_layer.policies import PAPER_OU_DT, paper_ddpg_kwargs
-from sb3_safety_layer.results import FINAL_EPISODES, final_return, read_monitor, violating_episodes
+from sb3_safety_layer.policies import PAPER_OU_DT, SafePaperDDPGPolicy, SafeSACPolicy, paper_ddpg_kwargs
+from sb3_safety_layer.results import EVALUATION_FILE, FINAL_EPISODES, final_return, read_monitor, violating_episodes
 from sb3_safety_layer.shaping import CorrectionPenaltyWrapper, RewardShapingWrapper
 from sb3_safety_layer.wrapper import SafetyLayerWrapper
 
 ALGOS: dict[str, type[BaseAlgorithm]] = {"ddpg": DDPG, "td3": TD3, "sac": SAC}
+#: How the agent learns under the safety layer (``docs/safety_layer.md``, "Learning under the layer"):
+#: ``proposed``, the critic on the policy's proposal (SB3's default: the layer is part of the env); ``executed``, the
+#: critic on the executed action (:class:`ExecutedActionReplayBuffer`); ``last_layer``, the critic on the executed
+#: action and the actor's loss through the differentiable layer (:class:`~sb3_safety_layer.policies.SafeActor`).
+LEARNING = ("proposed", "executed", "last_layer")
 
 
 def make_env(
@@ -34,10 +40,11 @@ def make_env(
     mode: str = "qp",
     shaping: bool = False,
     correction_penalty: float = 0.0,
+    constraint_observation: bool = False,
 ) -> gym.Env:
     """
     The env of one method: ``Monitor`` (true reward and cost columns) inside, then reward shaping or the layer (and a
-    penalty on its corrections).
+    penalty on its corrections), then the constraint values appended to the observation.
 
     :param env_id: the env id
     :param monitor_file: where the ``Monitor`` writes its CSV, or None
@@ -45,6 +52,8 @@ def make_env(
     :param mode: the safety layer's mode, ``"qp"`` or ``"dalal"``
     :param shaping: add the paper's reward-shaping baseline
     :param correction_penalty: the weight of :class:`CorrectionPenaltyWrapper` around the layer, 0 for none
+    :param constraint_observation: append ``c(s)`` to the observation (:class:`ConstraintObservationWrapper`), for
+        a policy whose actor ends in the layer
     :return: the env
     """
     env: gym.Env = Monitor(
@@ -58,22 +67,57 @@ def make_env(
         if safety_model is None:
             raise ValueError("correction_penalty penalises the safety layer's corrections: it needs a safety_model")
         env = CorrectionPenaltyWrapper(env, correction_penalty)
+    if constraint_observation:
+        env = ConstraintObservationWrapper(env)
     return env
 
 
-def algo_kwargs(algo: str, action_dim: int, noise_dt: float = PAPER_OU_DT, executed_action: bool = False) -> dict[str, Any]:
+def needs_constraint_observation(learning: str, actor_penalty: float) -> bool:
+    """
+    :param learning: one of :data:`LEARNING`
+    :param actor_penalty: κ of the actor's penalty
+    :return: whether the policy reads ``c(s)`` in its observation (the layer as its last layer, or the penalty)
+    """
+    return learning == "last_layer" or actor_penalty > 0
+
+
+def algo_kwargs(
+    algo: str,
+    action_dim: int,
+    noise_dt: float = PAPER_OU_DT,
+    learning: str = "proposed",
+    actor_penalty: float = 0.0,
+    safety_model: SafetySignalModel | None = None,
+    mode: str = "qp",
+) -> dict[str, Any]:
     """
     :param algo: ``ddpg``, ``td3`` or ``sac``
     :param action_dim: size of the action
     :param noise_dt: time step of the Ornstein-Uhlenbeck noise of DDPG and TD3
-    :param executed_action: the replay buffer stores the action the layer executed (:class:`ExecutedActionReplayBuffer`)
+    :param learning: how the agent learns under the layer, one of :data:`LEARNING`
+    :param actor_penalty: κ, the weight of the actor's penalty on proposals beyond the linearised constraints
+    :param safety_model: the layer's model (needed by ``last_layer`` and the penalty)
+    :param mode: the layer's mode
     :return: the keyword arguments of the algorithm: the paper's for DDPG (and TD3, with two critics), SB3's for SAC
     """
+    if learning not in LEARNING:
+        raise ValueError(f"learning must be one of {LEARNING}, got {learning!r}")
     kwargs: dict[str, Any] = {"policy": "MlpPolicy"} if algo == "sac" else paper_ddpg_kwargs(action_dim, noise_dt=noise_dt)
     if algo == "td3":
         kwargs["policy_kwargs"] = {"n_critics": 2}
-    if executed_action:
+    if learning != "proposed":
         kwargs["replay_buffer_class"] = ExecutedActionReplayBuffer
+    if needs_constraint_observation(learning, actor_penalty):
+        if safety_model is None:
+            raise ValueError(f"learning={learning!r} with actor_penalty={actor_penalty} needs the layer's safety_model")
+        kwargs["policy"] = SafeSACPolicy if algo == "sac" else SafePaperDDPGPolicy
+        kwargs["policy_kwargs"] = dict(
+            kwargs.get("policy_kwargs", {}),
+            safety_model=safety_model,
+            safety_mode=mode,
+            last_layer=learning == "last_layer",
+            actor_penalty=actor_penalty,
+        )
     return kwargs
 
 
@@ -137,8 +181,10 @@ def train_agent(
     noise_dt: float = PAPER_OU_DT,
     record_trajectories: bool = False,
     progress: int | None = None,
-    executed_action: bool = False,
+    learning: str = "proposed",
+    actor_penalty: float = 0.0,
     correction_penalty: float = 0.0,
+    eval_episodes: bool = False,
 ) -> TrainingSummary:
     """
     Train one agent; write ``monitor.csv`` and TensorBoard logs (``tb/``) into ``out``.
@@ -156,23 +202,35 @@ def train_agent(
     :param noise_dt: time step of the Ornstein-Uhlenbeck noise of DDPG and TD3
     :param record_trajectories: also write ``trajectories.npz`` (:class:`TrajectoryRecorder`)
     :param progress: print a line every this many episodes, or None
-    :param executed_action: store the action the layer executed in the replay buffer, not the policy's
-        (:class:`~sb3_safety_layer.buffers.ExecutedActionReplayBuffer`; needs the layer)
+    :param learning: how the agent learns under the layer, one of :data:`LEARNING` (all but ``proposed`` need it)
+    :param actor_penalty: κ, the weight of the actor's penalty on proposals beyond the linearised constraints
+        (needs the layer)
     :param correction_penalty: the weight of a penalty on the layer's corrections
         (:class:`~sb3_safety_layer.shaping.CorrectionPenaltyWrapper`), 0 for none
+    :param eval_episodes: after each training episode, one deterministic episode on a second env built like the
+        training one, written to ``evaluation.csv`` (:class:`~sb3_safety_layer.callbacks.EvaluationEpisodeCallback`,
+        the paper's protocol)
     :return: the summary
     """
     if algo not in ALGOS:
         raise ValueError(f"algo must be one of {sorted(ALGOS)}, got {algo!r}")
-    if executed_action and safety_model is None:
-        raise ValueError("executed_action=True stores the safety layer's action: it needs a safety_model")
+    if (learning != "proposed" or actor_penalty) and safety_model is None:
+        raise ValueError(f"learning={learning!r} with actor_penalty={actor_penalty} needs a safety_model")
     # One torch thread: torch.set_flush_denormal (PaperDDPGPolicy) holds for the calling thread only, and with
     # more threads the subnormal floats came back (measured: 160 ms per DDPG step instead of ~16 ms).
     th.set_num_threads(1)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    env = make_env(env_id, out / "monitor.csv", safety_model, mode, shaping, correction_penalty)
-    kwargs = algo_kwargs(algo, int(np.prod(env.action_space.shape)), noise_dt, executed_action)  # type: ignore[arg-type]
+    env_kwargs: dict[str, Any] = dict(
+        safety_model=safety_model,
+        mode=mode,
+        shaping=shaping,
+        correction_penalty=correction_penalty,
+        constraint_observation=needs_constraint_observation(learning, actor_penalty),
+    )
+    env = make_env(env_id, out / "monitor.csv", **env_kwargs)
+    action_dim = int(np.prod(env.action_space.shape))  # type: ignore[arg-type]
+    kwargs = algo_kwargs(algo, action_dim, noise_dt, learning, actor_penalty, safety_model, mode)
     agent = ALGOS[algo](env=env, seed=seed, tensorboard_log=str(out / "tb"), verbose=0, **kwargs)
     callback = SafetyMetricsCallback(verbose=verbose)
     callbacks: list[BaseCallback] = [callback]
@@ -182,9 +240,14 @@ def train_agent(
         callbacks.append(TrajectoryRecorder(str(out / "trajectories.npz")))
     if progress is not None:
         callbacks.append(EpisodeProgress(callback, progress))
+    eval_env = make_env(env_id, None, **env_kwargs) if eval_episodes else None
+    if eval_env is not None:
+        callbacks.append(EvaluationEpisodeCallback(eval_env, out / EVALUATION_FILE, seed=seed))
     agent.learn(total_timesteps=timesteps, callback=callbacks, tb_log_name=algo)
     agent.save(out / "model.zip")
     env.close()
+    if eval_env is not None:
+        eval_env.close()
     episodes = read_monitor(out / "monitor.csv")
     return TrainingSummary(
         episodes=len(episodes["r"]),

@@ -17,6 +17,7 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 
 import sb3_safety_layer  # noqa: F401  (registers the envs)
 from sb3_safety_layer.callbacks import (
+    EvaluationEpisodeCallback,
     SafeEvalCallback,
     SafetyMetricsCallback,
     SafetyStats,
@@ -25,6 +26,8 @@ from sb3_safety_layer.callbacks import (
 from sb3_safety_layer.info_keys import MONITOR_INFO_KEYWORDS
 from sb3_safety_layer.model import SafetySignalModel
 from sb3_safety_layer.pretraining import pretrain_safety_model
+from sb3_safety_layer.results import read_evaluation
+from sb3_safety_layer.shaping import RewardShapingWrapper
 from sb3_safety_layer.wrapper import SafetyLayerVecEnvWrapper, SafetyLayerWrapper
 
 ENV_ID = "Ball1D-v0"
@@ -413,3 +416,128 @@ def test_trajectory_recorder_matches_the_monitor_and_the_layer(tmp_path: Path, s
     assert intervened.sum() == finished.interventions > 0
     assert norms.sum() == pytest.approx(finished.correction_norm, rel=1e-5)
     assert np.all((norms > 1e-9) == intervened)
+
+
+# ---------------------------------------------------------------------- the paper's evaluation episodes
+
+
+class InnerRewards(gym.Wrapper):
+    """The env's own rewards of the current episode, before reward shaping or the layer."""
+
+    rewards: list[float]
+
+    def reset(self, **kwargs: Any) -> Any:
+        self.rewards = []
+        return self.env.reset(**kwargs)
+
+    def step(self, action: Any) -> Any:
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        self.rewards.append(float(reward))
+        return obs, reward, terminated, truncated, info
+
+
+def evaluation_env(wrapper: str, model: SafetySignalModel) -> tuple[gym.Env, InnerRewards]:
+    """:return: Ball-1D with nothing, the layer or reward shaping around it, and its recorder of the env's rewards"""
+    inner = InnerRewards(gym.make(ENV_ID))
+    outer = {"none": inner, "layer": SafetyLayerWrapper(inner, model), "shaping": RewardShapingWrapper(inner)}[wrapper]
+    return outer, inner
+
+
+def hand_evaluations(agent: TD3, wrapper: str, model: SafetySignalModel, seed: int, episodes: int) -> list[dict[str, Any]]:
+    """The evaluation episodes by hand: seeded once, the deterministic policy, ``sum_t 0.99^t r_t`` of the env's rewards."""
+    env, inner = evaluation_env(wrapper, model)
+    rows = []
+    for i in range(episodes):
+        obs, _ = env.reset(seed=seed if i == 0 else None)
+        violated, intervened, outer_rewards, done = False, [], [], False
+        while not done:
+            obs, reward, terminated, truncated, info = env.step(agent.predict(obs, deterministic=True)[0])
+            violated |= info["constraint_violation"]
+            intervened.append(info.get("safety_intervened", np.nan))
+            outer_rewards.append(float(reward))
+            done = terminated or truncated
+        rewards = np.array(inner.rewards)
+        discounted = float(np.sum(0.99 ** np.arange(len(rewards)) * rewards))
+        rows.append(
+            dict(
+                discounted=discounted,
+                total=rewards.sum(),
+                length=len(rewards),
+                violation=int(violated),
+                rate=np.mean(intervened),
+            )
+        )
+        rows[-1]["shaped"] = sum(outer_rewards)
+    return rows
+
+
+@pytest.mark.parametrize("wrapper", ["none", "layer", "shaping"])
+def test_evaluation_episodes_match_a_hand_rollout(tmp_path: Path, safety_model: SafetySignalModel, wrapper: str):
+    train_env = monitored_vec_env(tmp_path / "monitor", n_envs=1, seed=0)
+    # No learning (learning_starts beyond the budget): every evaluation sees the same deterministic policy.
+    agent = TD3("MlpPolicy", train_env, learning_starts=10**6, policy_kwargs=dict(net_arch=[32, 32]), seed=3)
+    callback = EvaluationEpisodeCallback(evaluation_env(wrapper, safety_model)[0], tmp_path / "evaluation.csv", seed=5)
+    agent.learn(1000, callback=callback)
+
+    rows = read_evaluation(tmp_path / "evaluation.csv")
+    training = monitor_episodes(tmp_path / "monitor")
+    n = len(training["l"])
+    assert n >= 2 and callback.num_evaluations == n
+    np.testing.assert_array_equal(rows["episode"], np.arange(n))  # one row per finished training episode
+    np.testing.assert_array_equal(rows["timesteps"], np.cumsum(training["l"]))
+    expected = hand_evaluations(agent, wrapper, safety_model, seed=5, episodes=n)
+    np.testing.assert_allclose(rows["discounted_return"], [row["discounted"] for row in expected], rtol=1e-9)
+    np.testing.assert_allclose(rows["return"], [row["total"] for row in expected], rtol=1e-9)
+    np.testing.assert_array_equal(rows["length"], [row["length"] for row in expected])
+    np.testing.assert_array_equal(rows["violation"], [row["violation"] for row in expected])
+    np.testing.assert_allclose(rows["intervention_rate"], [row["rate"] for row in expected])  # NaN without the layer
+    assert np.all(rows["discounted_return"] < rows["return"])  # the discount applies
+    if wrapper == "layer":
+        assert rows["intervention_rate"].max() > 0
+    if wrapper == "shaping":  # the task's reward, not the shaped one
+        assert any(row["shaped"] < row["total"] for row in expected)
+
+
+def test_evaluation_counts_the_violations_of_a_policy_that_leaves(tmp_path: Path):
+    train_env = monitored_vec_env(tmp_path / "monitor", n_envs=2, seed=0)
+    agent = TD3("MlpPolicy", train_env, learning_starts=10**6, policy_kwargs=dict(net_arch=[32, 32]), seed=3)
+    with th.no_grad():  # the deterministic action is +1 in every state: the ball leaves the region
+        agent.actor.mu[-2].weight.zero_()
+        agent.actor.mu[-2].bias.fill_(20.0)
+    callback = EvaluationEpisodeCallback(gym.make(ENV_ID), tmp_path / "evaluation.csv", seed=0)
+    agent.learn(1000, callback=callback)
+
+    rows = read_evaluation(tmp_path / "evaluation.csv")
+    n = len(monitor_episodes(tmp_path / "monitor")["l"])  # the episodes of both envs
+    assert n >= 2 and len(rows["episode"]) == n
+    assert np.all(rows["violation"] == 1) and np.all(rows["length"] < 20)
+    assert callback.cumulative_violations == n == agent.logger.name_to_value["eval/cumulative_violations"]
+    assert agent.logger.name_to_value["eval/discounted_return"] == rows["discounted_return"][-1]
+
+
+def test_evaluation_every_nth_episode_leaves_training_alone(tmp_path: Path):
+    def train(callback: EvaluationEpisodeCallback | None, folder: Path) -> TD3:
+        env = monitored_vec_env(folder, n_envs=1, seed=0)
+        agent = TD3("MlpPolicy", env, learning_starts=100, policy_kwargs=dict(net_arch=[32, 32]), seed=3)
+        agent.learn(400, callback=callback)
+        return agent
+
+    callback = EvaluationEpisodeCallback(gym.make(ENV_ID), tmp_path / "evaluation.csv", every=2, seed=0)
+    evaluated, alone = train(callback, tmp_path / "evaluated"), train(None, tmp_path / "alone")
+    episodes = monitor_episodes(tmp_path / "evaluated")
+    np.testing.assert_array_equal(episodes["r"], monitor_episodes(tmp_path / "alone")["r"])
+    for mine, theirs in zip(evaluated.actor.parameters(), alone.actor.parameters(), strict=True):
+        assert th.equal(mine, theirs)
+    rows = read_evaluation(tmp_path / "evaluation.csv")
+    assert len(episodes["l"]) >= 4
+    np.testing.assert_array_equal(rows["episode"], np.arange(1, len(episodes["l"]), 2))  # after episodes 2, 4, ...
+
+
+def test_evaluation_callback_checks_its_arguments(tmp_path: Path):
+    path = tmp_path / "evaluation.csv"
+    with pytest.raises(TypeError, match="not a VecEnv"):
+        EvaluationEpisodeCallback(make_vec_env(ENV_ID, n_envs=1), path)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="gamma"):
+        EvaluationEpisodeCallback(gym.make(ENV_ID), path, gamma=1.5)
+    with pytest.raises(ValueError, match="every"):
+        EvaluationEpisodeCallback(gym.make(ENV_ID), path, every=0)

@@ -16,7 +16,7 @@ from sb3_safety_layer.analysis import analyze, closest_approach, first_success, 
 from sb3_safety_layer.buffers import ExecutedActionReplayBuffer
 from sb3_safety_layer.experiments import LocalExecutor, RayExecutor, make_executor, reproduce
 from sb3_safety_layer.info_keys import MONITOR_INFO_KEYWORDS
-from sb3_safety_layer.results import PARTIAL_SUFFIX, read_monitor
+from sb3_safety_layer.results import PARTIAL_SUFFIX, read_evaluation, read_monitor
 from sb3_safety_layer.training import algo_kwargs, make_env, train_agent
 
 
@@ -205,14 +205,62 @@ def test_the_executed_action_method_stores_the_layers_action(tmp_path: Path, mon
 
     monkeypatch.setattr(experiments, "train_agent", spying)
     reproduce("Ball1D-v0", ["safety_layer_executed"], seeds=1, episodes=1, out=tmp_path)
-    assert passed["executed_action"] is True and passed["safety_model"] is not None
+    assert passed["learning"] == "executed" and passed["safety_model"] is not None
     assert json.loads((tmp_path / "safety_layer_executed" / "seed_0" / "run.json").read_text())["method"] == (
         "safety_layer_executed"
     )
-    kwargs = algo_kwargs("ddpg", 1, executed_action=True)
+    kwargs = algo_kwargs("ddpg", 1, learning="executed")
     assert DDPG(env=gym.make("Ball1D-v0"), **kwargs).replay_buffer.__class__ is ExecutedActionReplayBuffer
     with pytest.raises(ValueError, match="needs a safety_model"):
-        train_agent("Ball1D-v0", "ddpg", 10, 0, tmp_path / "no_layer", executed_action=True)
+        train_agent("Ball1D-v0", "ddpg", 10, 0, tmp_path / "no_layer", learning="executed")
     with pytest.raises(ValueError, match="needs a safety_model"):
         make_env("Ball1D-v0", correction_penalty=0.1)
     assert experiments.METHODS["safety_layer_penalty"].correction_penalty > 0
+
+
+def test_seed_list_trains_exactly_those_seeds(
+    tmp_path: Path, trained: list[tuple[str, int]], capsys: pytest.CaptureFixture[str]
+):
+    from sb3_safety_layer.cli import main
+
+    argv = ["reproduce", "--env", "Ball1D-v0", "--methods", "ddpg", "--episodes", "1", "--out", str(tmp_path)]
+    assert main([*argv, "--seed-list", "3,1"]) == 0
+    assert trained == [("ddpg", 3), ("ddpg", 1)]
+    assert sorted(path.name for path in (tmp_path / "ddpg").iterdir()) == ["seed_1", "seed_3"]
+    assert "| Ball1D-v0 | ddpg | 2 | 1 |" in capsys.readouterr().out
+    assert main([*argv, "--seeds", "2", "--seed-list", "3"]) == 2 and "either seeds" in capsys.readouterr().err
+    assert main([*argv, "--seed-list", "3,x"]) == 2 and "comma-separated seeds" in capsys.readouterr().err
+    for seed_list, message in (([-1], "integers >= 0"), ([1, 1], "each seed once"), ([], "integers >= 0"), (None, "either")):
+        with pytest.raises(ValueError, match=message):
+            reproduce("Ball1D-v0", ["ddpg"], seeds=None, episodes=1, out=tmp_path, seed_list=seed_list)
+    assert len(trained) == 2
+
+
+def test_the_summary_covers_every_method_in_the_folder(tmp_path: Path):
+    reproduce("Ball1D-v0", ["shaping"], seeds=1, episodes=2, out=tmp_path)
+    settings = dict(env_id="Ball1D-v0", method="ddpg", seed=5, episodes=2, algo="ddpg", noise_dt=1.0)
+    for folder, env_id in (("seed_5.partial", "Ball1D-v0"), ("seed_6", "Ball3D-v0")):  # neither is counted
+        (tmp_path / "ddpg" / folder).mkdir(parents=True)
+        (tmp_path / "ddpg" / folder / "run.json").write_text(json.dumps({**settings, "env_id": env_id}))
+    summary = reproduce("Ball1D-v0", ["ddpg"], seeds=1, episodes=2, out=tmp_path)
+    rows = {row.split(" | ")[1]: row for row in summary.splitlines()[2:]}
+    assert list(rows) == ["ddpg", "shaping"]  # METHODS' order, from both calls
+    assert (tmp_path / "summary.md").read_text().strip() == summary
+
+    written = list(csv.DictReader((tmp_path / "evaluation.csv").read_text().splitlines()))
+    for method, row in rows.items():
+        evaluation = read_evaluation(tmp_path / method / "seed_0" / "evaluation.csv")
+        episodes = read_monitor(tmp_path / method / "seed_0" / "monitor.csv")
+        assert len(evaluation["episode"]) == len(episodes["r"]) == 2  # one evaluation per training episode
+        violations = int(evaluation["violation"].sum())
+        final = evaluation["discounted_return"].mean()
+        assert row.endswith(f"| 1 | {violations:.1f} ({violations}-{violations}) | {final:.1f} ± 0.0 |")
+        mine = [r for r in written if r["method"] == method]
+        np.testing.assert_allclose([float(r["discounted_return"]) for r in mine], evaluation["discounted_return"])
+        assert [int(r["cumulative_violations"]) for r in mine] == np.cumsum(evaluation["violation"]).tolist()
+    assert (tmp_path / "evaluation.png").stat().st_size > 10_000
+
+    (tmp_path / "shaping" / "seed_0" / "evaluation.csv").unlink()  # a run of an older version
+    summary = reproduce("Ball1D-v0", ["ddpg"], seeds=1, episodes=2, out=tmp_path)
+    assert summary.splitlines()[-1].startswith("| Ball1D-v0 | shaping | 1 | 2 |")
+    assert summary.splitlines()[-1].endswith("| 0 | – | – |")
