@@ -522,7 +522,8 @@ class EvaluationEpisodeCallback(BaseCallback):
     (the training episode just finished, counted from 0), ``timesteps`` (training steps so far),
     ``discounted_return`` (``sum_t gamma^t r_t``), ``return`` (undiscounted), ``length``, ``violation`` (1 if some
     step had ``constraint_violation``, or without that key a positive ``cost``; else 0) and ``intervention_rate``
-    (the share of steps the layer corrected, ``safety_intervened``; empty without the layer). The rewards are the
+    (the share of steps whose proposal a layer corrected: the env's, ``safety_intervened``, or the actor's last
+    layer, :class:`~sb3_safety_layer.last_layer.SafetyCorrection`; empty without a layer). The rewards are the
     task's (:func:`task_reward`), as in ``monitor.csv``. The file is written anew, with its header, when this
     callback first starts training; later ``learn`` calls append to it.
 
@@ -575,9 +576,9 @@ class EvaluationEpisodeCallback(BaseCallback):
 
     def _evaluate(self) -> None:
         """Run one evaluation episode after training episode ``training_episodes - 1``; write and record it."""
-        discounted, undiscounted, stats = self._run_episode()
+        discounted, undiscounted, stats, corrected = self._run_episode()
         episode, violation = self.training_episodes - 1, int(stats.violations > 0)
-        rate = stats.interventions / stats.layer_steps if stats.layer_steps else None
+        rate = corrected / stats.steps if stats.layer_steps or self._actor_correction() else None
         self.num_evaluations += 1
         self.cumulative_violations += violation
         self._write(
@@ -590,8 +591,17 @@ class EvaluationEpisodeCallback(BaseCallback):
         if self.verbose >= 1:
             print(f"evaluation after training episode {episode}: discounted return {discounted:.2f}, violation {violation}")
 
-    def _run_episode(self) -> tuple[float, float, SafetyStats]:
-        """:return: the discounted and the undiscounted return of one deterministic episode, and its safety signals"""
+    def _actor_correction(self) -> Any:
+        """:return: the correction of a policy whose actor ends in the safety layer, or None"""
+        return getattr(self.model.policy, "correction", None)
+
+    def _run_episode(self) -> tuple[float, float, SafetyStats, int]:
+        """
+        :return: the discounted and the undiscounted return of one deterministic episode, its safety signals, and
+            the steps whose proposal a layer corrected (the env's, or the actor's last layer)
+        """
+        correction = self._actor_correction()
+        corrected_before = correction.corrected if correction is not None else 0
         obs, _ = self.eval_env.reset(seed=self.seed if self.num_evaluations == 0 else None)
         discounted, undiscounted, discount, stats = 0.0, 0.0, 1.0, SafetyStats()
         done = False
@@ -604,7 +614,8 @@ class EvaluationEpisodeCallback(BaseCallback):
             discount *= self.gamma
             stats.add_step(info)
             done = terminated or truncated
-        return discounted, undiscounted, stats
+        by_actor = correction.corrected - corrected_before if correction is not None else 0
+        return discounted, undiscounted, stats, min(stats.interventions + by_actor, stats.steps)
 
     def _write(self, row: Iterable[Any], mode: str = "a") -> None:
         """

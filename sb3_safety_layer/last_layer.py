@@ -112,6 +112,10 @@ class SafetyCorrection:
         self._half = (0.5 * (high - low)).astype(np.float64).reshape(-1)
         #: the mean penalty of the last call that computed it, for logging
         self.last_penalty = 0.0
+        #: while True (the policy's ``predict``), calls count their proposals and how many of them were corrected
+        self.counting = False
+        self.proposals = 0
+        self.corrected = 0
 
     def rows(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """
@@ -147,6 +151,9 @@ class SafetyCorrection:
         if not self.last_layer:
             return actions
         solved = solve_batch(mu, offset, g, -np.ones(mu.shape[1]), np.ones(mu.shape[1]), self.layer.mode)
+        if self.counting:
+            self.proposals += len(mu)
+            self.corrected += int(np.count_nonzero(np.abs(solved.action - mu).max(axis=1) > 1e-9))
         executed = th.as_tensor(solved.action, dtype=actions.dtype, device=actions.device)
         if not actions.requires_grad:
             return executed

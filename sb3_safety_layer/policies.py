@@ -274,6 +274,14 @@ class _SafetyPolicyMixin:
         data.update(self.safety_kwargs)
         return data
 
+    def _predict(self, observation: PyTorchObs, deterministic: bool = False) -> th.Tensor:
+        """``predict``'s actions, counted by the correction (``proposals``, ``corrected``)."""
+        self.correction.counting = True
+        try:
+            return super()._predict(observation, deterministic)  # type: ignore[misc]
+        finally:
+            self.correction.counting = False
+
 
 class SafeTD3Policy(_SafetyPolicyMixin, TD3Policy):
     """TD3's (and DDPG's) policy whose actor ends in the safety layer (:class:`SafeActor`); see ``_SafetyPolicyMixin``."""

@@ -188,7 +188,10 @@ def test_the_last_layer_agent_executes_safe_actions_and_saves(algo: type, ball_m
     assert ((offset + (g @ actions[:, :, None].astype(np.float64))[:, :, 0]) <= 1e-5).all()
     # the policy's own action at the upper face is corrected inward
     at_face = np.array([0.9, 0.0, 0.5, -0.8, 0.0], dtype=np.float32)
+    correction = agent.policy.correction
+    proposals = correction.proposals
     action, _ = agent.predict(at_face, deterministic=True)
+    assert correction.proposals == proposals + 1  # predict counts its proposals (the evaluation's correction rate)
     offset, g = agent.actor.correction.rows(at_face[None].astype(np.float64))
     assert (offset + g[0] @ action.astype(np.float64) <= 1e-6).all()
     agent.save(tmp_path / "agent.zip")
