@@ -23,12 +23,13 @@ from sb3_safety_layer.model import SafetySignalModel
 from sb3_safety_layer.policies import PAPER_OU_DT
 from sb3_safety_layer.pretraining import pretrain_safety_model, pretrain_settings
 from sb3_safety_layer.results import FINAL_EPISODES, PAPER_PLATEAU, plot_learning_curves, read_monitor, save_figure
-from sb3_safety_layer.training import ALGOS, make_env, train_agent
+from sb3_safety_layer.training import ALGOS, LEARNING, make_env, train_agent
 from sb3_safety_layer.wrapper import MODES
 from sb3_safety_layer.zoo import add_zoo_commands
 
 _PRETRAIN = inspect.signature(pretrain_safety_model).parameters  # the one source of the pre-training defaults
 _ANALYZE = inspect.signature(analyze_runs).parameters
+_TRAIN = inspect.signature(train_agent).parameters
 _DEFAULT_SEEDS = 3  # reproduce's seeds without --seeds or --seed-list
 
 
@@ -102,7 +103,10 @@ def train(args: argparse.Namespace) -> int:
     for label, (folder, model) in runs.items():
         print(f"\ntraining {label} on {args.env} for {args.timesteps} steps")
         start = time.perf_counter()
-        summary = train_agent(args.env, args.algo, args.timesteps, args.seed, folder, model, mode=args.layer, progress=10)
+        learning = dict(learning=args.learning, actor_penalty=args.actor_penalty) if model is not None else {}
+        summary = train_agent(
+            args.env, args.algo, args.timesteps, args.seed, folder, model, mode=args.layer, progress=10, **learning
+        )
         rows.append((label, summary, time.perf_counter() - start))
     print(f"\n{'run':<40} {'episodes':>8} {'violations':>10} {f'return (last {FINAL_EPISODES})':>17} {'time':>7}")
     for label, summary, seconds in rows:
@@ -210,6 +214,19 @@ def _parser() -> argparse.ArgumentParser:
         "--layer", default=MODES[0], choices=(*MODES, "none"), help="safety layer: exact QP, paper's closed form, or none"
     )
     sub.add_argument("--safety-model", default=None, help="a saved safety-signal model (default: pre-train one)")
+    sub.add_argument(
+        "--learning",
+        default=_TRAIN["learning"].default,
+        choices=LEARNING,
+        help="how the agent learns under the layer: critic on the proposed action, on the executed one, or the layer "
+        "as the actor's last layer",
+    )
+    sub.add_argument(
+        "--actor-penalty",
+        type=float,
+        default=_TRAIN["actor_penalty"].default,
+        help="weight of the actor's penalty on proposals beyond the linearised constraints",
+    )
     sub.add_argument("--out", default="runs/main", help="output folder: monitor.csv, tb/, training.png")
     sub.add_argument(
         "--compare",

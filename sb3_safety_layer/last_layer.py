@@ -22,6 +22,7 @@ import gymnasium as gym
 import numpy as np
 import torch as th
 from gymnasium import spaces
+from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_safety_layer.active_set import inverse_norms, packed_rows, solve_batch
 from sb3_safety_layer.data import constraint_values
@@ -94,22 +95,20 @@ class SafetyCorrection:
     >>> correction(obs, th.zeros(4, 1, requires_grad=True)).shape
     torch.Size([4, 1])
 
-    :param safety_layer: the layer whose model, mode and margin are used (the env's own, so both correct alike)
+    :param safety_layer: the layer whose model, mode and margin are used (the env's own, so that both correct alike),
+        or None until :meth:`bind` gives it (until then the actions pass unchanged)
     :param last_layer: correct the actions (else only the penalty acts)
     :param penalty: κ, the weight of the penalty on the proposal's normalised violation (0: none)
     """
 
-    def __init__(self, safety_layer: SafetyLayer, last_layer: bool = True, penalty: float = 0.0) -> None:
+    def __init__(self, safety_layer: SafetyLayer | None = None, last_layer: bool = True, penalty: float = 0.0) -> None:
         if not (isinstance(penalty, int | float) and penalty >= 0 and np.isfinite(penalty)):
             raise ValueError(f"penalty must be a finite number >= 0, got {penalty!r}")
-        self.layer = safety_layer
         self.last_layer = bool(last_layer)
         self.penalty = float(penalty)
-        model = safety_layer.model
-        self.obs_dim, self.num_constraints = model.obs_dim, model.num_constraints
-        low, high = safety_layer.action_space.low, safety_layer.action_space.high
-        self._mid = (0.5 * (high + low)).astype(np.float64).reshape(-1)
-        self._half = (0.5 * (high - low)).astype(np.float64).reshape(-1)
+        self.layer: SafetyLayer | None = None
+        if safety_layer is not None:
+            self.bind(safety_layer)
         #: the mean penalty of the last call that computed it, for logging
         self.last_penalty = 0.0
         #: while True (the policy's ``predict``), calls count their proposals and how many of them were corrected
@@ -117,12 +116,25 @@ class SafetyCorrection:
         self.proposals = 0
         self.corrected = 0
 
+    def bind(self, safety_layer: SafetyLayer) -> None:
+        """
+        :param safety_layer: the layer to apply from now on (its model is read at every call, so refits apply)
+        """
+        self.layer = safety_layer
+        model = safety_layer.model
+        self.obs_dim, self.num_constraints = model.obs_dim, model.num_constraints
+        low, high = safety_layer.action_space.low, safety_layer.action_space.high
+        self._mid = (0.5 * (high + low)).astype(np.float64).reshape(-1)
+        self._half = (0.5 * (high - low)).astype(np.float64).reshape(-1)
+
     def rows(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """
         :param obs: observations with the constraint values appended (B, obs_dim + K), float64
         :return: the linearised rows in the scaled action space: offsets ``c + h + margin + g·mid`` (B, H * K) and
             gradients ``g·half`` (B, H * K, d)
         """
+        if self.layer is None:
+            raise RuntimeError("the correction has no safety layer yet: bind() one (LastLayerCallback does at training start)")
         if obs.shape[1] != self.obs_dim + self.num_constraints:
             raise ValueError(
                 f"expected observations of size {self.obs_dim} + {self.num_constraints} constraint values "
@@ -141,8 +153,11 @@ class SafetyCorrection:
         :param actions: the proposed actions in [-1, 1] (B, d)
         :param pre_squash: the actions before the tanh, where the penalty's gradient is added (its value is that of
             ``actions``); None: no penalty
-        :return: the corrected actions (B, d), differentiable with respect to ``actions``
+        :return: the corrected actions (B, d), differentiable with respect to ``actions``; ``actions`` itself before
+            :meth:`bind`
         """
+        if self.layer is None:
+            return actions
         offset, g = self.rows(obs.detach().cpu().double().numpy())
         mu = actions.detach().cpu().double().numpy().reshape(len(offset), -1)
         if self.penalty and pre_squash is not None and pre_squash.requires_grad:
@@ -150,7 +165,7 @@ class SafetyCorrection:
             pre_squash.register_hook(lambda grad: grad + th.as_tensor(extra, dtype=grad.dtype, device=grad.device))
         if not self.last_layer:
             return actions
-        solved = solve_batch(mu, offset, g, -np.ones(mu.shape[1]), np.ones(mu.shape[1]), self.layer.mode)
+        solved = solve_batch(mu, offset, g, -np.ones(mu.shape[1]), np.ones(mu.shape[1]), self.layer.mode)  # type: ignore[union-attr]
         if self.counting:
             self.proposals += len(mu)
             self.corrected += int(np.count_nonzero(np.abs(solved.action - mu).max(axis=1) > 1e-9))
@@ -169,7 +184,7 @@ class SafetyCorrection:
             then the bounds), the Jacobian of the correction
         """
         d = g.shape[2]
-        if self.layer.mode == "qp":
+        if self.layer is not None and self.layer.mode == "qp":
             g, rows = np.concatenate([g, np.broadcast_to(np.eye(d), (len(g), d, d))], axis=1), np.concatenate([rows, fixed], 1)
         _, _, gp, gram = packed_rows(g, rows)
         factor = th.as_tensor(gp.transpose(0, 2, 1) @ _inverse(gram), dtype=y.dtype, device=y.device)  # (B, d, m)
@@ -188,3 +203,28 @@ class SafetyCorrection:
         self.last_penalty = self.penalty * float(size.mean())
         weight = np.where(size > 0, 1.0 / np.where(size > 0, size, 1.0), 0.0)[:, None] * excess * inv_norm
         return self.penalty / len(mu) * (weight[:, None, :] @ g)[:, 0, :]
+
+
+class LastLayerCallback(BaseCallback):
+    """
+    Bind the last layer of a policy of :mod:`sb3_safety_layer.policies` built without a safety model (an RL Zoo
+    config, a loaded agent) to the training env's own layer (``SafetyLayerWrapper.safety_layer``: its model, mode and
+    margin) when training starts. A policy that already has its layer is left as it is.
+
+    :param verbose: verbosity level
+    """
+
+    def _on_training_start(self) -> None:
+        policy = self.model.policy
+        correction = getattr(policy, "correction", None)
+        if not isinstance(correction, SafetyCorrection):
+            raise TypeError(f"LastLayerCallback needs a policy of sb3_safety_layer.policies, got {type(policy).__name__}")
+        if correction.layer is None:
+            try:
+                layer = self.training_env.get_attr("safety_layer")[0]
+            except AttributeError:
+                raise ValueError("LastLayerCallback needs the training env wrapped in SafetyLayerWrapper") from None
+            policy.bind_safety_layer(layer)  # type: ignore[operator]
+
+    def _on_step(self) -> bool:
+        return True

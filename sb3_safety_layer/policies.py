@@ -222,7 +222,9 @@ class _SafetyPolicyMixin:
         (:class:`~sb3_safety_layer.last_layer.ConstraintObservationWrapper`)
     :param action_space: the action space
     :param lr_schedule: the learning rate schedule
-    :param safety_model: the frozen safety-signal model of the env's layer (or its file)
+    :param safety_model: the frozen safety-signal model of the env's layer (or its file); None: the layer comes
+        later, from :meth:`bind_safety_layer` (:class:`~sb3_safety_layer.last_layer.LastLayerCallback` binds the
+        training env's own), and until then the actor's actions pass unchanged (the env's layer still corrects them)
     :param safety_mode: ``"qp"`` (exact) or ``"dalal"`` (the paper's closed form), as the env's layer
     :param safety_margin: None for the model's calibrated margin, as the env's layer
     :param last_layer: the actor's output goes through the correction (else only ``actor_penalty`` acts)
@@ -239,23 +241,14 @@ class _SafetyPolicyMixin:
         observation_space: spaces.Space,
         action_space: spaces.Box,
         lr_schedule: Callable[[float], float],
-        safety_model: SafetySignalModel | str | Path,
+        safety_model: SafetySignalModel | str | Path | None = None,
         safety_mode: str = "qp",
         safety_margin: float | list[float] | None = None,
         last_layer: bool = True,
         actor_penalty: float = 0.0,
         **kwargs: Any,
     ):
-        model = safety_model if isinstance(safety_model, SafetySignalModel) else SafetySignalModel.load(safety_model)
-        expected = model.obs_dim + model.num_constraints
-        if not isinstance(observation_space, spaces.Box) or observation_space.shape != (expected,):
-            raise ValueError(
-                f"the safety layer as the last layer needs observations of {model.obs_dim} values followed by the "
-                f"{model.num_constraints} constraint values (wrap the env in ConstraintObservationWrapper), "
-                f"got {observation_space}"
-            )
-        layer = SafetyLayer(model, action_space, mode=safety_mode, margin=safety_margin)
-        self.correction = SafetyCorrection(layer, last_layer=last_layer, penalty=actor_penalty)
+        self.correction = SafetyCorrection(last_layer=last_layer, penalty=actor_penalty)
         self.safety_kwargs = dict(
             safety_model=safety_model,
             safety_mode=safety_mode,
@@ -264,6 +257,24 @@ class _SafetyPolicyMixin:
             actor_penalty=actor_penalty,
         )
         super().__init__(observation_space, action_space, lr_schedule, **kwargs)  # type: ignore[call-arg]
+        if safety_model is not None:
+            model = safety_model if isinstance(safety_model, SafetySignalModel) else SafetySignalModel.load(safety_model)
+            self.bind_safety_layer(SafetyLayer(model, action_space, mode=safety_mode, margin=safety_margin))
+
+    def bind_safety_layer(self, layer: SafetyLayer) -> None:
+        """
+        :param layer: the safety layer the actor ends in from now on (the env's own, or one like it)
+        :raises ValueError: the observations do not carry the layer's constraint values
+        """
+        model, space = layer.model, self.observation_space  # type: ignore[attr-defined]
+        expected = model.obs_dim + model.num_constraints
+        if not isinstance(space, spaces.Box) or space.shape != (expected,):
+            raise ValueError(
+                f"the safety layer as the last layer needs observations of {model.obs_dim} values followed by the "
+                f"{model.num_constraints} constraint values (wrap the env in ConstraintObservationWrapper), "
+                f"got {space}"
+            )
+        self.correction.bind(layer)
 
     def make_actor(self, features_extractor: BaseFeaturesExtractor | None = None) -> Any:
         actor_kwargs = self._update_features_extractor(self.actor_kwargs, features_extractor)  # type: ignore[attr-defined]

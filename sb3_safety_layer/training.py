@@ -14,11 +14,12 @@ from stable_baselines3 import DDPG, SAC, TD3
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback, StopTrainingOnMaxEpisodes
 from stable_baselines3.common.monitor import Monitor
+from threadpoolctl import threadpool_limits
 
 from sb3_safety_layer.buffers import ExecutedActionReplayBuffer
 from sb3_safety_layer.callbacks import EvaluationEpisodeCallback, SafetyMetricsCallback, TrajectoryRecorder
 from sb3_safety_layer.info_keys import MONITOR_INFO_KEYWORDS
-from sb3_safety_layer.last_layer import ConstraintObservationWrapper
+from sb3_safety_layer.last_layer import ConstraintObservationWrapper, LastLayerCallback
 from sb3_safety_layer.model import SafetySignalModel
 from sb3_safety_layer.policies import PAPER_OU_DT, SafePaperDDPGPolicy, SafeSACPolicy, paper_ddpg_kwargs
 from sb3_safety_layer.results import EVALUATION_FILE, FINAL_EPISODES, final_return, read_monitor, violating_episodes
@@ -87,8 +88,6 @@ def algo_kwargs(
     noise_dt: float = PAPER_OU_DT,
     learning: str = "proposed",
     actor_penalty: float = 0.0,
-    safety_model: SafetySignalModel | None = None,
-    mode: str = "qp",
 ) -> dict[str, Any]:
     """
     :param algo: ``ddpg``, ``td3`` or ``sac``
@@ -96,9 +95,9 @@ def algo_kwargs(
     :param noise_dt: time step of the Ornstein-Uhlenbeck noise of DDPG and TD3
     :param learning: how the agent learns under the layer, one of :data:`LEARNING`
     :param actor_penalty: κ, the weight of the actor's penalty on proposals beyond the linearised constraints
-    :param safety_model: the layer's model (needed by ``last_layer`` and the penalty)
-    :param mode: the layer's mode
-    :return: the keyword arguments of the algorithm: the paper's for DDPG (and TD3, with two critics), SB3's for SAC
+    :return: the keyword arguments of the algorithm: the paper's for DDPG (and TD3, with two critics), SB3's for SAC;
+        with ``last_layer`` or the penalty, a policy of :mod:`sb3_safety_layer.policies` that
+        :class:`~sb3_safety_layer.last_layer.LastLayerCallback` binds to the env's layer
     """
     if learning not in LEARNING:
         raise ValueError(f"learning must be one of {LEARNING}, got {learning!r}")
@@ -108,15 +107,9 @@ def algo_kwargs(
     if learning != "proposed":
         kwargs["replay_buffer_class"] = ExecutedActionReplayBuffer
     if needs_constraint_observation(learning, actor_penalty):
-        if safety_model is None:
-            raise ValueError(f"learning={learning!r} with actor_penalty={actor_penalty} needs the layer's safety_model")
         kwargs["policy"] = SafeSACPolicy if algo == "sac" else SafePaperDDPGPolicy
         kwargs["policy_kwargs"] = dict(
-            kwargs.get("policy_kwargs", {}),
-            safety_model=safety_model,
-            safety_mode=mode,
-            last_layer=learning == "last_layer",
-            actor_penalty=actor_penalty,
+            kwargs.get("policy_kwargs", {}), last_layer=learning == "last_layer", actor_penalty=actor_penalty
         )
     return kwargs
 
@@ -230,10 +223,12 @@ def train_agent(
     )
     env = make_env(env_id, out / "monitor.csv", **env_kwargs)
     action_dim = int(np.prod(env.action_space.shape))  # type: ignore[arg-type]
-    kwargs = algo_kwargs(algo, action_dim, noise_dt, learning, actor_penalty, safety_model, mode)
+    kwargs = algo_kwargs(algo, action_dim, noise_dt, learning, actor_penalty)
     agent = ALGOS[algo](env=env, seed=seed, tensorboard_log=str(out / "tb"), verbose=0, **kwargs)
     callback = SafetyMetricsCallback(verbose=verbose)
     callbacks: list[BaseCallback] = [callback]
+    if needs_constraint_observation(learning, actor_penalty):
+        callbacks.append(LastLayerCallback())
     if max_episodes is not None:
         callbacks.append(StopTrainingOnMaxEpisodes(max_episodes))
     if record_trajectories:
@@ -243,7 +238,10 @@ def train_agent(
     eval_env = make_env(env_id, None, **env_kwargs) if eval_episodes else None
     if eval_env is not None:
         callbacks.append(EvaluationEpisodeCallback(eval_env, out / EVALUATION_FILE, seed=seed))
-    agent.learn(total_timesteps=timesteps, callback=callbacks, tb_log_name=algo)
+    # One BLAS thread too: the last layer's batched model pass (numpy) took 23 ms instead of 1 ms with two OpenBLAS
+    # threads on a machine whose other core trained another run.
+    with threadpool_limits(1):
+        agent.learn(total_timesteps=timesteps, callback=callbacks, tb_log_name=algo)
     agent.save(out / "model.zip")
     env.close()
     if eval_env is not None:

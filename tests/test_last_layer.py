@@ -15,7 +15,7 @@ import sb3_safety_layer  # noqa: F401  (registers the envs)
 from sb3_safety_layer import SafetyLayer, SafetyLayerWrapper, SafetySignalModel
 from sb3_safety_layer.active_set import solve_batch
 from sb3_safety_layer.buffers import ExecutedActionReplayBuffer
-from sb3_safety_layer.last_layer import ConstraintObservationWrapper, SafetyCorrection
+from sb3_safety_layer.last_layer import ConstraintObservationWrapper, LastLayerCallback, SafetyCorrection
 from sb3_safety_layer.policies import SafeActor, SafePaperDDPGPolicy, SafeSACActor, SafeSACPolicy, SafeTD3Policy
 from sb3_safety_layer.projection import dalal_correction, qp_correction
 from sb3_safety_layer.training import algo_kwargs
@@ -204,18 +204,32 @@ def test_the_last_layer_policy_needs_the_constraint_observation(ball_model: Path
     env = SafetyLayerWrapper(gym.make("Ball1D-v0"), str(ball_model))
     with pytest.raises(ValueError, match="ConstraintObservationWrapper"):
         TD3(SafeTD3Policy, env, policy_kwargs=dict(safety_model=str(ball_model)))
+    with pytest.raises(ValueError, match="ConstraintObservationWrapper"):
+        TD3(SafeTD3Policy, env).learn(1, callback=LastLayerCallback())
+    plain = ConstraintObservationWrapper(gym.make("Ball1D-v0"))
+    with pytest.raises(ValueError, match="SafetyLayerWrapper"):
+        TD3(SafeTD3Policy, plain).learn(1, callback=LastLayerCallback())
 
 
-def test_learning_ways_are_one_argument_apart(ball_model: Path):
-    model = SafetySignalModel.load(ball_model)
+def test_the_callback_binds_the_envs_own_layer(ball_model: Path):
+    env = _safe_env(SafetySignalModel.load(ball_model))
+    agent = DDPG(SafeTD3Policy, env, learning_starts=10, seed=0)
+    at_face = np.array([0.9, 0.0, 0.5, -0.8, 0.0], dtype=np.float32)
+    assert agent.policy.correction.layer is None  # unbound: the actor's action passes unchanged
+    agent.learn(20, callback=LastLayerCallback())
+    assert agent.policy.correction.layer is env.get_wrapper_attr("safety_layer")
+    action, _ = agent.predict(at_face, deterministic=True)
+    offset, g = agent.policy.correction.rows(at_face[None].astype(np.float64))
+    assert (offset + g[0] @ action.astype(np.float64) <= 1e-6).all()
+
+
+def test_learning_ways_are_one_argument_apart():
     assert "replay_buffer_class" not in algo_kwargs("ddpg", 1)
     executed = algo_kwargs("ddpg", 1, learning="executed")
     assert executed["replay_buffer_class"] is ExecutedActionReplayBuffer and executed["policy"] is not SafePaperDDPGPolicy
-    last = algo_kwargs("ddpg", 1, learning="last_layer", safety_model=model)
+    last = algo_kwargs("ddpg", 1, learning="last_layer")
     assert last["policy"] is SafePaperDDPGPolicy and last["policy_kwargs"]["last_layer"]
-    penalty = algo_kwargs("sac", 1, learning="executed", actor_penalty=1.0, safety_model=model)
+    penalty = algo_kwargs("sac", 1, learning="executed", actor_penalty=1.0)
     assert penalty["policy"] is SafeSACPolicy and not penalty["policy_kwargs"]["last_layer"]
     with pytest.raises(ValueError, match="learning must be one of"):
         algo_kwargs("ddpg", 1, learning="projected")
-    with pytest.raises(ValueError, match="needs the layer's safety_model"):
-        algo_kwargs("ddpg", 1, learning="last_layer")
