@@ -39,7 +39,7 @@ from sb3_safety_layer.results import (
     save_figure,
     violating_episodes,
 )
-from sb3_safety_layer.training import train_agent
+from sb3_safety_layer.training import DEFAULT_ACTOR_PENALTY, train_agent
 
 
 class Method(NamedTuple):
@@ -60,8 +60,8 @@ METHODS: dict[str, Method] = {
     "safety_layer_dalal": Method("dalal"),
     "safety_layer_executed": Method("qp", learning="executed"),
     "safety_layer_last": Method("qp", learning="last_layer"),
-    "safety_layer_last_penalty": Method("qp", learning="last_layer", actor_penalty=1.0),
-    "safety_layer_executed_penalty": Method("qp", learning="executed", actor_penalty=1.0),
+    "safety_layer_last_penalty": Method("qp", learning="last_layer", actor_penalty=DEFAULT_ACTOR_PENALTY),
+    "safety_layer_executed_penalty": Method("qp", learning="executed", actor_penalty=DEFAULT_ACTOR_PENALTY),
     "safety_layer_penalty": Method("qp", correction_penalty=0.1),
 }
 #: The paper's comparison: DDPG alone, with reward shaping, with the safety layer.

@@ -32,6 +32,8 @@ ALGOS: dict[str, type[BaseAlgorithm]] = {"ddpg": DDPG, "td3": TD3, "sac": SAC}
 #: critic on the executed action (:class:`ExecutedActionReplayBuffer`); ``last_layer``, the critic on the executed
 #: action and the actor's loss through the differentiable layer (:class:`~sb3_safety_layer.policies.SafeActor`).
 LEARNING = ("proposed", "executed", "last_layer")
+#: κ of the actor's penalty where a method uses it: 1, the constant of Kasaura et al. 2023's "+" variants
+DEFAULT_ACTOR_PENALTY = 1.0
 
 
 def make_env(

@@ -33,7 +33,7 @@ from sb3_safety_layer.results import (
     read_monitors,
     violating_episodes,
 )
-from sb3_safety_layer.training import algo_kwargs
+from sb3_safety_layer.training import algo_kwargs, needs_constraint_observation
 
 VIDEO_SUFFIXES = (".gif", ".mp4")
 #: env id -> (zoo training steps: the paper's episodes times the longest episode, action size)
@@ -47,26 +47,37 @@ PAPER_ZOO_ENVS: dict[str, tuple[int, int]] = {
 ZOO_MONITOR_KWARGS = f"dict(info_keywords={MONITOR_INFO_KEYWORDS})"
 
 
-def paper_ddpg_hyperparams(env_id: str, algo: str = "ddpg") -> dict[str, Any]:
+def paper_ddpg_hyperparams(env_id: str, algo: str = "ddpg", learning: str = "proposed", actor_penalty: float = 0.0) -> dict[str, Any]:
     """
     The zoo hyper-parameters of the paper's DDPG (SPEC §3) on one env, with the Ornstein-Uhlenbeck noise object:
     the zoo's ``noise_type`` builds SB3's noise with dt = 0.01, so a YAML config cannot give the paper's.
 
     :param env_id: one of :data:`PAPER_ZOO_ENVS`
     :param algo: ``ddpg``, or ``td3`` (the same networks with two critics and SB3's TD3 defaults)
+    :param learning: how the agent learns under the layer (:data:`~sb3_safety_layer.training.LEARNING`); all but
+        ``proposed`` need :func:`safety_layer_env_wrapper` (with ``constraint_observation`` for ``last_layer`` and
+        the penalty)
+    :param actor_penalty: κ of the actor's penalty on proposals beyond the linearised constraints
     :return: the hyper-parameters, without ``env_wrapper``
     """
     if env_id not in PAPER_ZOO_ENVS or algo not in ("ddpg", "td3"):
         raise ValueError(f"expected an env of {sorted(PAPER_ZOO_ENVS)} and algo 'ddpg' or 'td3', got {env_id!r}, {algo!r}")
     n_timesteps, n_actions = PAPER_ZOO_ENVS[env_id]
-    hyperparams = algo_kwargs(algo, n_actions)  # the values of `train` and `reproduce`
+    hyperparams = algo_kwargs(algo, n_actions, learning=learning, actor_penalty=actor_penalty)  # as `train`, `reproduce`
     policy = hyperparams["policy"]
+    callbacks = ["sb3_safety_layer.callbacks.SafetyMetricsCallback"]
+    if needs_constraint_observation(learning, actor_penalty):
+        callbacks.append("sb3_safety_layer.last_layer.LastLayerCallback")
     hyperparams.update(
         n_timesteps=n_timesteps,
         policy=f"{policy.__module__}.{policy.__qualname__}",  # config.yml keeps names, not classes
         monitor_kwargs=ZOO_MONITOR_KWARGS,
-        callback="sb3_safety_layer.callbacks.SafetyMetricsCallback",
+        callback=callbacks[0] if len(callbacks) == 1 else callbacks,
     )
+    if "replay_buffer_class" in hyperparams:
+        # rl_zoo3.enjoy needs a string ("HerReplayBuffer" in replay_buffer_class); the zoo evaluates it in its module
+        buffer = hyperparams["replay_buffer_class"]
+        hyperparams["replay_buffer_class"] = f"get_class_by_name('{buffer.__module__}.{buffer.__qualname__}')"
     return hyperparams
 
 
@@ -81,14 +92,19 @@ def shaping_env_wrapper(env_id: str) -> list[dict[str, dict[str, float]]]:
     return [{"sb3_safety_layer.shaping.RewardShapingWrapper": {"margin": margin, "penalty": penalty}}]
 
 
-def safety_layer_env_wrapper(env_id: str) -> list[dict[str, dict[str, Any]]]:
+def safety_layer_env_wrapper(env_id: str, constraint_observation: bool = False) -> list[dict[str, dict[str, Any]] | str]:
     """
     :param env_id: the env id
+    :param constraint_observation: also append ``c(s)`` to the observation (``ConstraintObservationWrapper``), for a
+        policy whose actor ends in the layer
     :return: the ``env_wrapper`` entry of the safety layer: exact QP, margin 0, pre-trained on first use and cached
         (``safety_model: auto``) with seed 0 and the env's ``PRETRAIN_DEFAULTS`` (which ``auto`` applies)
     """
     kwargs = dict(safety_model="auto", mode="qp", margin=0.0, pretrain_kwargs={"seed": 0})
-    return [{"sb3_safety_layer.wrapper.SafetyLayerWrapper": kwargs}]
+    entries: list[dict[str, dict[str, Any]] | str] = [{"sb3_safety_layer.wrapper.SafetyLayerWrapper": kwargs}]
+    if constraint_observation:
+        entries.append("sb3_safety_layer.last_layer.ConstraintObservationWrapper")
+    return entries
 
 
 def _import_zoo() -> Any:

@@ -23,9 +23,11 @@ from sb3_safety_layer.buffers import ExecutedActionReplayBuffer
 from sb3_safety_layer.callbacks import SafetyMetricsCallback
 from sb3_safety_layer.cli import main
 from sb3_safety_layer.info_keys import MONITOR_INFO_KEYWORDS
-from sb3_safety_layer.policies import PAPER_OU_DT, OrnsteinUhlenbeckNoise, PaperDDPGPolicy
+from sb3_safety_layer.last_layer import LastLayerCallback
+from sb3_safety_layer.policies import PAPER_OU_DT, OrnsteinUhlenbeckNoise, PaperDDPGPolicy, SafePaperDDPGPolicy, SafeSACPolicy
 from sb3_safety_layer.results import cumulative_violations
 from sb3_safety_layer.shaping import PAPER_SHAPING, RewardShapingWrapper
+from sb3_safety_layer.training import DEFAULT_ACTOR_PENALTY
 from sb3_safety_layer.wrapper import SafetyLayerWrapper
 
 rl_zoo3 = pytest.importorskip("rl_zoo3")
@@ -38,7 +40,13 @@ ALGOS = ("ddpg", "td3", "sac")
 VARIANTS = ("plain", "shaping", "safety_layer")
 #: the documented budgets: the paper's episodes times the longest episode
 BUDGETS = {"Ball1D-v0": 100_000, "Ball3D-v0": 600_000, "SpaceshipCorridor-v0": 27_000, "SpaceshipArena-v0": 540_000}
-WRAPPERS = {"plain": None, "shaping": RewardShapingWrapper, "safety_layer": SafetyLayerWrapper, "executed": SafetyLayerWrapper}
+WRAPPERS = {
+    "plain": None,
+    "shaping": RewardShapingWrapper,
+    "safety_layer": SafetyLayerWrapper,
+    "executed": SafetyLayerWrapper,
+    "last": SafetyLayerWrapper,
+}
 
 
 def n_steps(env_id: str) -> int:
@@ -47,10 +55,13 @@ def n_steps(env_id: str) -> int:
 
 
 def config_path(algo: str, variant: str) -> Path:
-    """:return: the config file of an algorithm and variant (``executed``: DDPG only; DDPG and TD3 are Python configs)"""
+    """:return: the config file of an algorithm and variant (``executed``: DDPG only; ``last``: the layer as the actor's
+    last layer; DDPG and TD3 are Python configs)"""
     if variant == "executed":
         return EXECUTED
     suffix = ".yml" if algo == "sac" else ".py"
+    if variant == "last":
+        return CONFIGS / f"{algo}_safety_layer_last{suffix}"
     return CONFIGS / (f"{algo}{suffix}" if variant == "plain" else f"{algo}_{variant}{suffix}")
 
 
@@ -154,6 +165,20 @@ def test_executed_config(form: str, env_id: str, tmp_path: Path, monkeypatch: py
     assert [type(callback) for callback in callbacks] == [SafetyMetricsCallback]
 
 
+@pytest.mark.parametrize("env_id", envs.ENV_IDS)
+@pytest.mark.parametrize("algo", ALGOS)
+def test_last_layer_config(algo: str, env_id: str, tmp_path: Path) -> None:
+    """The layer as the actor's last layer: its policy, the executed action, the callback that binds it, c(s) observed."""
+    _, saved, hyperparams, env_wrapper, callbacks = zoo_hyperparams(str(config_path(algo, "last")), algo, env_id, tmp_path)
+    assert hyperparams["policy"] is (SafeSACPolicy if algo == "sac" else SafePaperDDPGPolicy)
+    assert hyperparams["policy_kwargs"]["last_layer"] and hyperparams["policy_kwargs"]["actor_penalty"] == DEFAULT_ACTOR_PENALTY
+    assert isinstance(saved["replay_buffer_class"], str) and hyperparams["replay_buffer_class"] is ExecutedActionReplayBuffer
+    assert [type(callback) for callback in callbacks] == [SafetyMetricsCallback, LastLayerCallback]
+    names = [next(iter(entry)) if isinstance(entry, dict) else entry for entry in saved["env_wrapper"]]
+    assert names == ["sb3_safety_layer.wrapper.SafetyLayerWrapper", "sb3_safety_layer.last_layer.ConstraintObservationWrapper"]
+    assert int(saved["n_timesteps"]) == BUDGETS[env_id] and hyperparams["batch_size"] == 256
+
+
 # ---------------------------------------------------------------------------------------------------- real zoo runs
 
 
@@ -200,7 +225,8 @@ def check_run(run_: ZooRun, monkeypatch: pytest.MonkeyPatch) -> None:
     env_id, exp = run_.env_id, run_.exp
     assert (exp / f"{env_id}.zip").is_file() and (exp / "evaluations.npz").is_file()
     config = read_yaml(exp / env_id / "config.yml")
-    assert config["callback"] == "sb3_safety_layer.callbacks.SafetyMetricsCallback"
+    callback = config["callback"]
+    assert (callback[0] if isinstance(callback, list) else callback) == "sb3_safety_layer.callbacks.SafetyMetricsCallback"
     if run_.algo != "sac":  # config.yml keeps the noise object of the Python config, with its dt
         assert isinstance(config["action_noise"], OrnsteinUhlenbeckNoise) and config["action_noise"]._dt == PAPER_OU_DT
     # Monitor got the cost columns: one row per finished episode
@@ -213,7 +239,7 @@ def check_run(run_: ZooRun, monkeypatch: pytest.MonkeyPatch) -> None:
     # The callback's counts reached TensorBoard and agree with monitor.csv
     tags = scalars(run_.tb)
     expected = {"safety/cumulative_violations", "safety/episodes", "safety/band_rate", "rollout/ep_cost_mean"}
-    if run_.variant in ("safety_layer", "executed"):
+    if run_.variant in ("safety_layer", "executed", "last"):
         expected |= {"safety/intervention_rate", "safety/cumulative_interventions", "safety/prediction_error"}
     assert expected <= set(tags), sorted(tags)
     assert tags["safety/episodes"][-1] == len(episodes.returns)
@@ -245,9 +271,9 @@ def check_run(run_: ZooRun, monkeypatch: pytest.MonkeyPatch) -> None:
     else:
         assert chain.index(wrapper) < chain.index(Monitor)
     executed = type(model.replay_buffer) is ExecutedActionReplayBuffer  # type: ignore[attr-defined]
-    assert executed == (run_.variant == "executed")
+    assert executed == (run_.variant in ("executed", "last"))
     env.close()
-    if run_.variant in ("safety_layer", "executed"):
+    if run_.variant in ("safety_layer", "executed", "last"):
         # Train env, eval env, enjoy and the reload above shared one pre-training: one model, never rewritten
         assert len(before) == 1
         assert [(path, digest(path), path.stat().st_mtime_ns) for path in sorted(run_.cache.glob("*.pt"))] == before
@@ -263,7 +289,7 @@ def iter_wrappers(env: gym.Env) -> list[gym.Env]:
     return chain
 
 
-@pytest.mark.parametrize("variant", [*VARIANTS, "executed"])
+@pytest.mark.parametrize("variant", [*VARIANTS, "executed", "last"])
 def test_zoo_train_enjoy(variant: str, zoo_run: Callable[..., ZooRun], monkeypatch: pytest.MonkeyPatch) -> None:
     check_run(zoo_run("ddpg", "Ball1D-v0", variant), monkeypatch)
 
@@ -272,7 +298,7 @@ def test_zoo_train_enjoy(variant: str, zoo_run: Callable[..., ZooRun], monkeypat
 @pytest.mark.parametrize(
     "algo,env_id,variant",
     # The other algorithms and envs with the safety layer (their other variants: test_config, same zoo machinery)
-    [("td3", "Ball1D-v0", "safety_layer"), ("sac", "Ball1D-v0", "safety_layer")]
+    [("td3", "Ball1D-v0", "safety_layer"), ("sac", "Ball1D-v0", "safety_layer"), ("sac", "Ball1D-v0", "last")]
     + [("ddpg", env_id, "safety_layer") for env_id in envs.ENV_IDS[1:]],
 )
 def test_zoo_train_enjoy_slow(

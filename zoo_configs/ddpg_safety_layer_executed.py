@@ -15,11 +15,6 @@ saves them to ``config.yml`` for ``rl_zoo3.enjoy``, which needs ``replay_buffer_
 from sb3_safety_layer.zoo import PAPER_ZOO_ENVS, paper_ddpg_hyperparams, safety_layer_env_wrapper
 
 hyperparams = {
-    env_id: {
-        **paper_ddpg_hyperparams(env_id, "ddpg"),
-        "env_wrapper": safety_layer_env_wrapper(env_id),
-        # Store info["action_executed"] (rescaled to [-1, 1]) in the replay buffer
-        "replay_buffer_class": "get_class_by_name('sb3_safety_layer.buffers.ExecutedActionReplayBuffer')",
-    }
+    env_id: {**paper_ddpg_hyperparams(env_id, "ddpg", learning="executed"), "env_wrapper": safety_layer_env_wrapper(env_id)}
     for env_id in PAPER_ZOO_ENVS
 }

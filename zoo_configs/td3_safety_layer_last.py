@@ -1,0 +1,22 @@
+"""
+RL Baselines3 Zoo hyper-parameters in Python form: TD3 with the safety layer as the actor's last layer
+(``learning="last_layer"`` with the actor penalty, see docs/safety_layer.md, "Learning under the layer").
+
+    python -m rl_zoo3.train --algo td3 --env Ball3D-v0 --gym-packages sb3_safety_layer \
+        -conf zoo_configs/td3_safety_layer_last.py -tb runs/
+
+td3_safety_layer.py plus: the constraint values appended to the observation (``ConstraintObservationWrapper``, after
+the layer), a policy whose actor ends in the layer (``sb3_safety_layer.policies.SafePaperDDPGPolicy``, bound to the
+env's own layer by ``LastLayerCallback`` at training start), the executed action in the replay buffer.
+"""
+
+from sb3_safety_layer.training import DEFAULT_ACTOR_PENALTY
+from sb3_safety_layer.zoo import PAPER_ZOO_ENVS, paper_ddpg_hyperparams, safety_layer_env_wrapper
+
+hyperparams = {
+    env_id: {
+        **paper_ddpg_hyperparams(env_id, "td3", learning="last_layer", actor_penalty=DEFAULT_ACTOR_PENALTY),
+        "env_wrapper": safety_layer_env_wrapper(env_id, constraint_observation=True),
+    }
+    for env_id in PAPER_ZOO_ENVS
+}
