@@ -47,7 +47,9 @@ PAPER_ZOO_ENVS: dict[str, tuple[int, int]] = {
 ZOO_MONITOR_KWARGS = f"dict(info_keywords={MONITOR_INFO_KEYWORDS})"
 
 
-def paper_ddpg_hyperparams(env_id: str, algo: str = "ddpg", learning: str = "proposed", actor_penalty: float = 0.0) -> dict[str, Any]:
+def paper_ddpg_hyperparams(
+    env_id: str, algo: str = "ddpg", learning: str = "proposed", actor_penalty: float = 0.0
+) -> dict[str, Any]:
     """
     The zoo hyper-parameters of the paper's DDPG (SPEC §3) on one env, with the Ornstein-Uhlenbeck noise object:
     the zoo's ``noise_type`` builds SB3's noise with dt = 0.01, so a YAML config cannot give the paper's.

@@ -169,9 +169,10 @@ def test_executed_config(form: str, env_id: str, tmp_path: Path, monkeypatch: py
 @pytest.mark.parametrize("algo", ALGOS)
 def test_last_layer_config(algo: str, env_id: str, tmp_path: Path) -> None:
     """The layer as the actor's last layer: its policy, the executed action, the callback that binds it, c(s) observed."""
-    _, saved, hyperparams, env_wrapper, callbacks = zoo_hyperparams(str(config_path(algo, "last")), algo, env_id, tmp_path)
+    _, saved, hyperparams, _, callbacks = zoo_hyperparams(str(config_path(algo, "last")), algo, env_id, tmp_path)
     assert hyperparams["policy"] is (SafeSACPolicy if algo == "sac" else SafePaperDDPGPolicy)
-    assert hyperparams["policy_kwargs"]["last_layer"] and hyperparams["policy_kwargs"]["actor_penalty"] == DEFAULT_ACTOR_PENALTY
+    policy_kwargs = hyperparams["policy_kwargs"]
+    assert policy_kwargs["last_layer"] and policy_kwargs["actor_penalty"] == DEFAULT_ACTOR_PENALTY
     assert isinstance(saved["replay_buffer_class"], str) and hyperparams["replay_buffer_class"] is ExecutedActionReplayBuffer
     assert [type(callback) for callback in callbacks] == [SafetyMetricsCallback, LastLayerCallback]
     names = [next(iter(entry)) if isinstance(entry, dict) else entry for entry in saved["env_wrapper"]]
