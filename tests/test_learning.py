@@ -72,3 +72,35 @@ def test_train_command_prints_summary_and_writes_logs(tmp_path):
     for folder in (tmp_path, tmp_path / "no_layer"):
         assert list((folder / "tb").rglob("events.out.tfevents.*")) and (folder / "monitor.csv").is_file()
     assert (tmp_path / "training.png").is_file() and (tmp_path / "safety_model.pt").is_file()
+
+
+def _evaluation_correction_rate(tmp_path, learning: str, actor_penalty: float, episodes: int) -> list[float]:
+    """:return: the share of each evaluation episode's steps whose proposal a layer corrected (DDPG, Ball-3D, seed 0)"""
+    safety_model = pretrain_safety_model("Ball3D-v0", seed=0, n_steps=20_000)[0]
+    out = tmp_path / f"{learning}_{actor_penalty}"
+    train_agent(
+        "Ball3D-v0",
+        "ddpg",
+        300 * episodes,
+        seed=0,
+        out=out,
+        safety_model=safety_model,
+        verbose=0,
+        learning=learning,
+        actor_penalty=actor_penalty,
+        eval_episodes=True,
+    )
+    rows = list(csv.DictReader(open(out / "evaluation.csv")))
+    return [float(row["intervention_rate"]) for row in rows]
+
+
+def test_the_last_layer_keeps_the_actor_off_the_faces(tmp_path):
+    """
+    Ball-3D, the paper's DDPG: with the layer in the env and the critic on the proposal, the actor saturates into a
+    corner within a few episodes and the layer corrects nearly every step; through the layer as its last layer, with
+    the penalty, the deterministic policy stays off the faces (docs/RESULTS.md).
+    """
+    proposed = _evaluation_correction_rate(tmp_path, "proposed", 0.0, episodes=6)
+    last = _evaluation_correction_rate(tmp_path, "last_layer", 1.0, episodes=6)
+    assert min(proposed[-3:]) > 0.8, proposed
+    assert max(last[-3:]) < 0.2, last
