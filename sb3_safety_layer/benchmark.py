@@ -32,6 +32,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.noise import NormalActionNoise
 
+from sb3_safety_layer.buffers import ExecutedActionReplayBuffer
 from sb3_safety_layer.calibration import SafetyModelRefitCallback
 from sb3_safety_layer.callbacks import SafetyMetricsCallback
 from sb3_safety_layer.envs import VELOCITY_ENV_IDS
@@ -45,12 +46,16 @@ from sb3_safety_layer.results import (
     read_monitor,
     save_figure,
 )
+from sb3_safety_layer.last_layer import ConstraintObservationWrapper, LastLayerCallback
+from sb3_safety_layer.policies import SafeSACPolicy, SafeTD3Policy
 from sb3_safety_layer.training import ALGOS as TRAINING_ALGOS
+from sb3_safety_layer.training import DEFAULT_ACTOR_PENALTY
 from sb3_safety_layer.wrapper import SafetyLayerWrapper
 
 ALGOS: dict[str, type[BaseAlgorithm]] = {name: TRAINING_ALGOS[name] for name in ("sac", "td3")}
-#: plain: the algorithm alone; layer: the safety layer (calibrated margin) with online refit
-METHODS = ("plain", "layer")
+#: plain: the algorithm alone; layer: the safety layer (calibrated margin) with online refit; layer_last: the same with
+#: the layer as the actor's last layer and the actor penalty (``training.LEARNING``)
+METHODS = ("plain", "layer", "layer_last")
 RESULT_FILE = "result.json"
 EPISODE_COLUMNS = ("env", "algo", "method", "seed", "episode", "timesteps", "return", "length", "cost", "cumulative_cost")
 
@@ -90,12 +95,21 @@ class BenchmarkRun:
 
 
 def _agent(run: BenchmarkRun, env: gym.Env) -> BaseAlgorithm:
-    """SB3's defaults, with the zoo's MuJoCo ``learning_starts`` and, for TD3, its Gaussian action noise (0.1)."""
-    kwargs: dict[str, Any] = {"learning_starts": min(run.learning_starts, run.steps)}
+    """
+    SB3's defaults, with the zoo's MuJoCo ``learning_starts`` and, for TD3, its Gaussian action noise (0.1); for
+    ``layer_last`` the layer as the actor's last layer, with the actor penalty (``docs/safety_layer.md``).
+    """
+    kwargs: dict[str, Any] = {"learning_starts": min(run.learning_starts, run.steps), "policy": "MlpPolicy"}
     if run.algo == "td3":
         dim = int(np.prod(env.action_space.shape))  # type: ignore[arg-type]
         kwargs["action_noise"] = NormalActionNoise(np.zeros(dim), 0.1 * np.ones(dim))
-    return ALGOS[run.algo]("MlpPolicy", env, seed=run.seed, verbose=0, tensorboard_log=str(run.folder / "tb"), **kwargs)
+    if run.method == "layer_last":
+        kwargs.update(
+            policy=SafeSACPolicy if run.algo == "sac" else SafeTD3Policy,
+            policy_kwargs=dict(last_layer=True, actor_penalty=DEFAULT_ACTOR_PENALTY),
+            replay_buffer_class=ExecutedActionReplayBuffer,
+        )
+    return ALGOS[run.algo](env=env, seed=run.seed, verbose=0, tensorboard_log=str(run.folder / "tb"), **kwargs)
 
 
 def train_run(run: BenchmarkRun) -> dict[str, Any]:
@@ -119,7 +133,7 @@ def train_run(run: BenchmarkRun) -> dict[str, Any]:
     callbacks: list[BaseCallback] = [metrics]
     result: dict[str, Any] = {**asdict(run), "out": str(run.out)}
     refit: SafetyModelRefitCallback | None = None
-    if run.method == "layer":
+    if run.method != "plain":
         settings = pretrain_settings(run.env_id, n_steps=run.pretrain_steps, seed=run.seed)
         model, report = pretrain_safety_model(gym.make(run.env_id), **settings)
         model.save(run.folder / "safety_model.pt", extra={"report": report.to_dict()})
@@ -128,6 +142,9 @@ def train_run(run: BenchmarkRun) -> dict[str, Any]:
         if run.refit_freq > 0:
             refit = SafetyModelRefitCallback(refit_freq=run.refit_freq, min_samples=run.refit_min_samples, seed=run.seed)
             callbacks.append(refit)
+        if run.method == "layer_last":
+            env = ConstraintObservationWrapper(env)
+            callbacks.append(LastLayerCallback())
     agent = _agent(run, env)
     agent.learn(run.steps, callback=callbacks)
     env.close()
@@ -316,7 +333,7 @@ def add_benchmark_commands(commands: Any) -> None:
         help=f"env ids, e.g. of {', '.join(VELOCITY_ENV_IDS)}",
     )
     sub.add_argument("--algos", nargs="+", default=sorted(ALGOS), choices=sorted(ALGOS), help="algorithms")
-    sub.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS, help="without and with the layer")
+    sub.add_argument("--methods", nargs="+", default=list(METHODS[:2]), choices=METHODS, help="without and with the layer")
     sub.add_argument("--seeds", nargs="+", type=int, default=[0, 1], help="seeds")
     sub.add_argument("--steps", type=int, default=200_000, help="training steps per run")
     sub.add_argument("--out", default="runs/velocity", help="output folder")

@@ -232,16 +232,20 @@ class SafetyModelRefitCallback(BaseCallback):
             return  # a later ``learn`` call that continues the episodes: the recorded states still hold
         # SB3 has just reset the envs: the first states and their constraint values
         vec_normalize = self.model.get_vec_normalize_env()
-        obs = np.asarray(self.model._last_obs if vec_normalize is None else self.model._last_original_obs, dtype=np.float32)
+        obs = self._layer_obs(self.model._last_obs if vec_normalize is None else self.model._last_original_obs)
         infos = self.training_env.unwrapped.reset_infos
         self._pending = [(obs[i], constraint_values(infos[i], f"reset info of env {i}")) for i in range(n_envs)]
 
-    def _original(self, obs: np.ndarray) -> np.ndarray:
-        vec_normalize = self.model.get_vec_normalize_env()
-        return np.asarray(obs if vec_normalize is None else vec_normalize.get_original_obs(), dtype=np.float32)
+    def _layer_obs(self, obs: Any) -> np.ndarray:
+        """
+        :return: the observations the layer saw: without the constraint values that ``ConstraintObservationWrapper``
+            appends after them
+        """
+        return np.asarray(obs, dtype=np.float32)[..., : self.models[0].obs_dim]
 
     def _on_step(self) -> bool:
-        new_obs = self._original(self.locals["new_obs"])
+        vec_normalize = self.model.get_vec_normalize_env()
+        new_obs = self._layer_obs(self.locals["new_obs"] if vec_normalize is None else vec_normalize.get_original_obs())
         dones = self.locals["dones"]
         for i, info in enumerate(self.locals["infos"]):
             if ACTION_EXECUTED not in info:

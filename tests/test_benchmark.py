@@ -58,3 +58,11 @@ def test_summary_table_keeps_runs_of_different_lengths_apart():
     rows = summary_table(results).splitlines()[2:]
     assert len(rows) == 2
     assert "| 1 | 30000 | 1300 | 4.33 % |" in rows[0] and "| 1 | 40000 | 1000 | 2.50 % |" in rows[1]
+
+
+def test_velocity_with_the_layer_as_the_actors_last_layer(tmp_path):
+    out = tmp_path / "velocity"
+    assert main([*ARGS, "--algos", "sac", "--methods", "layer_last", "--out", str(out)]) == 0
+    result = json.loads((out / "SB3SafeHopperVelocity-v0" / "sac_layer_last" / "seed_0" / "result.json").read_text())
+    assert result["method"] == "layer_last" and result["steps"] == 600 and len(result["refits"]) == 1
+    assert "layer_last" in (out / "summary.md").read_text()
