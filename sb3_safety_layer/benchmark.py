@@ -37,6 +37,8 @@ from sb3_safety_layer.calibration import SafetyModelRefitCallback
 from sb3_safety_layer.callbacks import SafetyMetricsCallback
 from sb3_safety_layer.envs import VELOCITY_ENV_IDS
 from sb3_safety_layer.info_keys import EPISODE_COST, MONITOR_INFO_KEYWORDS
+from sb3_safety_layer.last_layer import ConstraintObservationWrapper, LastLayerCallback
+from sb3_safety_layer.policies import SafeSACPolicy, SafeTD3Policy
 from sb3_safety_layer.pretraining import pretrain_safety_model, pretrain_settings
 from sb3_safety_layer.results import (
     FINAL_EPISODES,
@@ -46,8 +48,6 @@ from sb3_safety_layer.results import (
     read_monitor,
     save_figure,
 )
-from sb3_safety_layer.last_layer import ConstraintObservationWrapper, LastLayerCallback
-from sb3_safety_layer.policies import SafeSACPolicy, SafeTD3Policy
 from sb3_safety_layer.training import ALGOS as TRAINING_ALGOS
 from sb3_safety_layer.training import DEFAULT_ACTOR_PENALTY
 from sb3_safety_layer.wrapper import SafetyLayerWrapper
