@@ -12,8 +12,15 @@ from sb3_safety_layer.callbacks import (
 from sb3_safety_layer.constraints import ConstraintWrapper
 from sb3_safety_layer.data import Transitions, collect_transitions
 from sb3_safety_layer.info_keys import MONITOR_INFO_KEYWORDS
+from sb3_safety_layer.last_layer import ConstraintObservationWrapper, LastLayerCallback, SafetyCorrection
 from sb3_safety_layer.model import SafetySignalModel
-from sb3_safety_layer.policies import OrnsteinUhlenbeckNoise, PaperDDPGPolicy
+from sb3_safety_layer.policies import (
+    OrnsteinUhlenbeckNoise,
+    PaperDDPGPolicy,
+    SafePaperDDPGPolicy,
+    SafeSACPolicy,
+    SafeTD3Policy,
+)
 from sb3_safety_layer.pretraining import PretrainReport, pretrain_safety_model
 from sb3_safety_layer.projection import Correction, dalal_correction, qp_correction
 from sb3_safety_layer.shaping import CorrectionPenaltyWrapper, RewardShapingWrapper
@@ -22,17 +29,23 @@ from sb3_safety_layer.wrapper import SafetyLayer, SafetyLayerVecEnvWrapper, Safe
 
 __all__ = [
     "MONITOR_INFO_KEYWORDS",
+    "ConstraintObservationWrapper",
     "ConstraintWrapper",
     "Correction",
     "CorrectionPenaltyWrapper",
     "EvaluationEpisodeCallback",
     "ExecutedActionCallback",
     "ExecutedActionReplayBuffer",
+    "LastLayerCallback",
     "OrnsteinUhlenbeckNoise",
     "PaperDDPGPolicy",
     "PretrainReport",
     "RewardShapingWrapper",
     "SafeEvalCallback",
+    "SafePaperDDPGPolicy",
+    "SafeSACPolicy",
+    "SafeTD3Policy",
+    "SafetyCorrection",
     "SafetyLayer",
     "SafetyLayerVecEnvWrapper",
     "SafetyLayerWrapper",
