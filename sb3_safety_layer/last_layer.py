@@ -209,7 +209,8 @@ class LastLayerCallback(BaseCallback):
     """
     Bind the last layer of a policy of :mod:`sb3_safety_layer.policies` built without a safety model (an RL Zoo
     config, a loaded agent) to the training env's own layer (``SafetyLayerWrapper.safety_layer``: its model, mode and
-    margin) when training starts. A policy that already has its layer is left as it is.
+    margin) when training starts. A policy that already has its layer is left as it is. With the actor penalty, it
+    records ``train/actor_penalty`` (the penalty of the last gradient step) at every step.
 
     :param verbose: verbosity level
     """
@@ -225,6 +226,9 @@ class LastLayerCallback(BaseCallback):
             except AttributeError:
                 raise ValueError("LastLayerCallback needs the training env wrapped in SafetyLayerWrapper") from None
             policy.bind_safety_layer(layer)  # type: ignore[operator]
+        self._correction = correction
 
     def _on_step(self) -> bool:
+        if self._correction.penalty:
+            self.logger.record("train/actor_penalty", self._correction.last_penalty)
         return True

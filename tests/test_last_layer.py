@@ -233,3 +233,23 @@ def test_learning_ways_are_one_argument_apart():
     assert penalty["policy"] is SafeSACPolicy and not penalty["policy_kwargs"]["last_layer"]
     with pytest.raises(ValueError, match="learning must be one of"):
         algo_kwargs("ddpg", 1, learning="projected")
+
+
+def test_the_last_layer_with_several_envs_and_a_saved_buffer(ball_model: Path, tmp_path: Path):
+    from stable_baselines3.common.env_util import make_vec_env
+
+    model = SafetySignalModel.load(ball_model)
+    venv = make_vec_env(
+        "Ball1D-v0", n_envs=2, seed=0, wrapper_class=lambda env: ConstraintObservationWrapper(SafetyLayerWrapper(env, model))
+    )
+    agent = TD3(SafeTD3Policy, venv, replay_buffer_class=ExecutedActionReplayBuffer, learning_starts=50, seed=0)
+    agent.learn(100, callback=LastLayerCallback())
+    assert agent.policy.correction.layer is venv.get_attr("safety_layer")[0]
+    obs = agent.replay_buffer.observations[:50].reshape(-1, 5)  # both envs' transitions carry c(s)
+    np.testing.assert_allclose(obs[:, 3:], np.stack([0.1 - obs[:, 0], obs[:, 0] - 0.9], axis=1), atol=1e-6)
+    agent.save_replay_buffer(tmp_path / "buffer.pkl")
+    loaded = TD3(SafeTD3Policy, venv, replay_buffer_class=ExecutedActionReplayBuffer, seed=0)
+    loaded.load_replay_buffer(tmp_path / "buffer.pkl")
+    np.testing.assert_array_equal(loaded.replay_buffer.observations, agent.replay_buffer.observations)
+    loaded.learn(20, callback=LastLayerCallback(), reset_num_timesteps=False)  # trains on the loaded transitions
+    assert loaded.policy.correction.layer is not None
