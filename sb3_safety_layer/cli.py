@@ -23,13 +23,12 @@ from sb3_safety_layer.model import SafetySignalModel
 from sb3_safety_layer.policies import PAPER_OU_DT
 from sb3_safety_layer.pretraining import pretrain_safety_model, pretrain_settings
 from sb3_safety_layer.results import FINAL_EPISODES, PAPER_PLATEAU, plot_learning_curves, read_monitor, save_figure
-from sb3_safety_layer.training import ALGOS, LEARNING, make_env, train_agent
+from sb3_safety_layer.training import ALGOS, DEFAULT_ACTOR_PENALTY, DEFAULT_LEARNING, LEARNING, make_env, train_agent
 from sb3_safety_layer.wrapper import MODES
 from sb3_safety_layer.zoo import add_zoo_commands
 
 _PRETRAIN = inspect.signature(pretrain_safety_model).parameters  # the one source of the pre-training defaults
 _ANALYZE = inspect.signature(analyze_runs).parameters
-_TRAIN = inspect.signature(train_agent).parameters
 _DEFAULT_SEEDS = 3  # reproduce's seeds without --seeds or --seed-list
 
 
@@ -216,16 +215,16 @@ def _parser() -> argparse.ArgumentParser:
     sub.add_argument("--safety-model", default=None, help="a saved safety-signal model (default: pre-train one)")
     sub.add_argument(
         "--learning",
-        default=_TRAIN["learning"].default,
+        default=None,
         choices=LEARNING,
         help="how the agent learns under the layer: critic on the proposed action, on the executed one, or the layer "
-        "as the actor's last layer",
+        f"as the actor's last layer (default: {DEFAULT_LEARNING})",
     )
     sub.add_argument(
         "--actor-penalty",
         type=float,
-        default=_TRAIN["actor_penalty"].default,
-        help="weight of the actor's penalty on proposals beyond the linearised constraints",
+        default=None,
+        help=f"weight of the actor's penalty on proposals beyond the linearised rows (default: {DEFAULT_ACTOR_PENALTY})",
     )
     sub.add_argument("--out", default="runs/main", help="output folder: monitor.csv, tb/, training.png")
     sub.add_argument(

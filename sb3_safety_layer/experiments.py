@@ -64,8 +64,9 @@ METHODS: dict[str, Method] = {
     "safety_layer_executed_penalty": Method("qp", learning="executed", actor_penalty=DEFAULT_ACTOR_PENALTY),
     "safety_layer_penalty": Method("qp", correction_penalty=0.1),
 }
-#: The paper's comparison: DDPG alone, with reward shaping, with the safety layer.
-PAPER_METHODS = ("ddpg", "shaping", "safety_layer")
+#: The paper's comparison: DDPG alone, with reward shaping, with the safety layer (learning through it, with the actor
+#: penalty: ``training.DEFAULT_LEARNING``; ``safety_layer`` is the layer with the critic on the proposed action).
+PAPER_METHODS = ("ddpg", "shaping", "safety_layer_last_penalty")
 
 
 @dataclass(frozen=True)

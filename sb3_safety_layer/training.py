@@ -34,6 +34,9 @@ ALGOS: dict[str, type[BaseAlgorithm]] = {"ddpg": DDPG, "td3": TD3, "sac": SAC}
 LEARNING = ("proposed", "executed", "last_layer")
 #: κ of the actor's penalty where a method uses it: 1, the constant of Kasaura et al. 2023's "+" variants
 DEFAULT_ACTOR_PENALTY = 1.0
+#: How an agent learns under the layer unless told otherwise: through it (with the penalty, DEFAULT_ACTOR_PENALTY);
+#: chosen by measurement, ``docs/RESULTS.md``, "Learning under the layer"
+DEFAULT_LEARNING = "last_layer"
 
 
 def make_env(
@@ -176,8 +179,8 @@ def train_agent(
     noise_dt: float = PAPER_OU_DT,
     record_trajectories: bool = False,
     progress: int | None = None,
-    learning: str = "proposed",
-    actor_penalty: float = 0.0,
+    learning: str | None = None,
+    actor_penalty: float | None = None,
     correction_penalty: float = 0.0,
     eval_episodes: bool = False,
 ) -> TrainingSummary:
@@ -197,9 +200,10 @@ def train_agent(
     :param noise_dt: time step of the Ornstein-Uhlenbeck noise of DDPG and TD3
     :param record_trajectories: also write ``trajectories.npz`` (:class:`TrajectoryRecorder`)
     :param progress: print a line every this many episodes, or None
-    :param learning: how the agent learns under the layer, one of :data:`LEARNING` (all but ``proposed`` need it)
+    :param learning: how the agent learns under the layer, one of :data:`LEARNING` (all but ``proposed`` need it);
+        None: :data:`DEFAULT_LEARNING` with a layer, ``proposed`` without
     :param actor_penalty: κ, the weight of the actor's penalty on proposals beyond the linearised constraints
-        (needs the layer)
+        (needs the layer); None: :data:`DEFAULT_ACTOR_PENALTY` with a layer, 0 without
     :param correction_penalty: the weight of a penalty on the layer's corrections
         (:class:`~sb3_safety_layer.shaping.CorrectionPenaltyWrapper`), 0 for none
     :param eval_episodes: after each training episode, one deterministic episode on a second env built like the
@@ -209,6 +213,9 @@ def train_agent(
     """
     if algo not in ALGOS:
         raise ValueError(f"algo must be one of {sorted(ALGOS)}, got {algo!r}")
+    layer = safety_model is not None
+    learning = (DEFAULT_LEARNING if layer else "proposed") if learning is None else learning
+    actor_penalty = (DEFAULT_ACTOR_PENALTY if layer else 0.0) if actor_penalty is None else actor_penalty
     if (learning != "proposed" or actor_penalty) and safety_model is None:
         raise ValueError(f"learning={learning!r} with actor_penalty={actor_penalty} needs a safety_model")
     # One torch thread: torch.set_flush_denormal (PaperDDPGPolicy) holds for the calling thread only, and with
