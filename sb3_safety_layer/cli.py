@@ -19,6 +19,7 @@ from sb3_safety_layer.analysis import analyze as analyze_runs
 from sb3_safety_layer.benchmark import add_benchmark_commands
 from sb3_safety_layer.envs import ENV_IDS
 from sb3_safety_layer.experiments import METHODS, PAPER_METHODS
+from sb3_safety_layer.last_layer import SafetyCorrection
 from sb3_safety_layer.model import SafetySignalModel
 from sb3_safety_layer.policies import PAPER_OU_DT
 from sb3_safety_layer.pretraining import pretrain_safety_model, pretrain_settings
@@ -165,10 +166,17 @@ def evaluate(args: argparse.Namespace) -> int:
             safety_model = SafetySignalModel.load(args.safety_model, env=gym.make(args.env))
         if args.layer is not None and safety_model is None:
             raise ValueError("--layer goes with --safety-model")
-        env = DummyVecEnv([lambda: make_env(args.env, None, safety_model, args.layer or MODES[0])])
-        env.seed(args.seed)
         # no replay buffer is needed to act
         agent = ALGOS[args.algo].load(args.model, device="cpu", buffer_size=1, optimize_memory_usage=False)
+        observes_constraints = isinstance(getattr(agent.policy, "correction", None), SafetyCorrection)  # its last layer
+        env = DummyVecEnv(
+            [
+                lambda: make_env(
+                    args.env, None, safety_model, args.layer or MODES[0], constraint_observation=observes_constraints
+                )
+            ]
+        )
+        env.seed(args.seed)
     evaluation = evaluate_safety(agent, env, args.n_episodes, deterministic=not args.stochastic)
     for i, (ret, length, stats) in enumerate(zip(evaluation.returns, evaluation.lengths, evaluation.stats, strict=True)):
         print(f"episode {i + 1}: return {ret:.1f}, length {length}, cost {stats.cost:.0f}, violations {stats.violations}")
