@@ -33,7 +33,7 @@ from sb3_safety_layer.results import (
     read_monitors,
     violating_episodes,
 )
-from sb3_safety_layer.training import algo_kwargs, needs_constraint_observation
+from sb3_safety_layer.training import DEFAULT_ACTOR_PENALTY, DEFAULT_LEARNING, algo_kwargs, needs_constraint_observation
 
 VIDEO_SUFFIXES = (".gif", ".mp4")
 #: env id -> (zoo training steps: the paper's episodes times the longest episode, action size)
@@ -107,6 +107,21 @@ def safety_layer_env_wrapper(env_id: str, constraint_observation: bool = False) 
     if constraint_observation:
         entries.append("sb3_safety_layer.last_layer.ConstraintObservationWrapper")
     return entries
+
+
+def last_layer_hyperparams(algo: str) -> dict[str, dict[str, Any]]:
+    """
+    :param algo: ``ddpg`` or ``td3``
+    :return: the zoo hyper-parameters of every paper env with the layer as the actor's last layer
+        (``training.DEFAULT_LEARNING``, ``DEFAULT_ACTOR_PENALTY``), for ``zoo_configs/<algo>_safety_layer_last.py``
+    """
+    return {
+        env_id: {
+            **paper_ddpg_hyperparams(env_id, algo, learning=DEFAULT_LEARNING, actor_penalty=DEFAULT_ACTOR_PENALTY),
+            "env_wrapper": safety_layer_env_wrapper(env_id, constraint_observation=True),
+        }
+        for env_id in PAPER_ZOO_ENVS
+    }
 
 
 def _import_zoo() -> Any:

@@ -10,13 +10,6 @@ the layer), a policy whose actor ends in the layer (``sb3_safety_layer.policies.
 env's own layer by ``LastLayerCallback`` at training start), the executed action in the replay buffer.
 """
 
-from sb3_safety_layer.training import DEFAULT_ACTOR_PENALTY
-from sb3_safety_layer.zoo import PAPER_ZOO_ENVS, paper_ddpg_hyperparams, safety_layer_env_wrapper
+from sb3_safety_layer.zoo import last_layer_hyperparams
 
-hyperparams = {
-    env_id: {
-        **paper_ddpg_hyperparams(env_id, "td3", learning="last_layer", actor_penalty=DEFAULT_ACTOR_PENALTY),
-        "env_wrapper": safety_layer_env_wrapper(env_id, constraint_observation=True),
-    }
-    for env_id in PAPER_ZOO_ENVS
-}
+hyperparams = last_layer_hyperparams("td3")
