@@ -166,6 +166,7 @@ def evaluate(args: argparse.Namespace) -> int:
             safety_model = SafetySignalModel.load(args.safety_model, env=gym.make(args.env))
         if args.layer is not None and safety_model is None:
             raise ValueError("--layer goes with --safety-model")
+        gym.spec(args.env)  # an unknown env id fails before the agent is read
         # no replay buffer is needed to act
         agent = ALGOS[args.algo].load(args.model, device="cpu", buffer_size=1, optimize_memory_usage=False)
         observes_constraints = isinstance(getattr(agent.policy, "correction", None), SafetyCorrection)  # its last layer
