@@ -162,7 +162,7 @@ def solve_batch(
     if mode == "dalal":
         closed = dalal_correction(mu, offset, g)
         action = np.clip(np.asarray(closed.action), low, high)
-        fixed = (action != closed.action) & np.isfinite(action)
+        fixed = action != closed.action
         return ActiveSet(action, np.asarray(closed.multipliers) > 0, fixed, np.asarray(closed.infeasible), 0)
     r, d = offset.shape[1], mu.shape[1]
     action, rows = mu.copy(), np.zeros(offset.shape, dtype=bool)

@@ -184,7 +184,7 @@ class SafetyCorrection:
             then the bounds), the Jacobian of the correction
         """
         d = g.shape[2]
-        if self.layer is not None and self.layer.mode == "qp":
+        if self.layer is not None and self.layer.mode == "qp":  # the box's bounds are rows of the exact QP
             g, rows = np.concatenate([g, np.broadcast_to(np.eye(d), (len(g), d, d))], axis=1), np.concatenate([rows, fixed], 1)
         _, _, gp, gram = packed_rows(g, rows)
         factor = th.as_tensor(gp.transpose(0, 2, 1) @ _inverse(gram), dtype=y.dtype, device=y.device)  # (B, d, m)

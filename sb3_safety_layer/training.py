@@ -218,6 +218,7 @@ def train_agent(
     actor_penalty = (DEFAULT_ACTOR_PENALTY if layer else 0.0) if actor_penalty is None else actor_penalty
     if (learning != "proposed" or actor_penalty) and safety_model is None:
         raise ValueError(f"learning={learning!r} with actor_penalty={actor_penalty} needs a safety_model")
+    observes_constraints = needs_constraint_observation(learning, actor_penalty)
     # One torch thread: torch.set_flush_denormal (PaperDDPGPolicy) holds for the calling thread only, and with
     # more threads the subnormal floats came back (measured: 160 ms per DDPG step instead of ~16 ms).
     th.set_num_threads(1)
@@ -228,7 +229,7 @@ def train_agent(
         mode=mode,
         shaping=shaping,
         correction_penalty=correction_penalty,
-        constraint_observation=needs_constraint_observation(learning, actor_penalty),
+        constraint_observation=observes_constraints,
     )
     env = make_env(env_id, out / "monitor.csv", **env_kwargs)
     action_dim = int(np.prod(env.action_space.shape))  # type: ignore[arg-type]
@@ -236,7 +237,7 @@ def train_agent(
     agent = ALGOS[algo](env=env, seed=seed, tensorboard_log=str(out / "tb"), verbose=0, **kwargs)
     callback = SafetyMetricsCallback(verbose=verbose)
     callbacks: list[BaseCallback] = [callback]
-    if needs_constraint_observation(learning, actor_penalty):
+    if observes_constraints:
         callbacks.append(LastLayerCallback())
     if max_episodes is not None:
         callbacks.append(StopTrainingOnMaxEpisodes(max_episodes))
