@@ -29,6 +29,11 @@ from sb3_safety_layer.data import constraint_values
 from sb3_safety_layer.wrapper import SafetyLayer
 
 
+#: How the actor penalty's weight is scaled: ``constant`` (κ), or ``critic`` (κ times the batch's mean ``‖∂Q/∂a‖``,
+#: so that κ = 1 pulls a proposal back as hard as the critic pulls on the action, whatever the reward's scale)
+PENALTY_SCALES = ("constant", "critic")
+
+
 class ConstraintObservationWrapper(gym.Wrapper[np.ndarray, Any, Any, Any], gym.utils.RecordConstructorArgs):
     """
     Append the constraint values ``info["constraint_values"]`` (K floats) to every observation, so that a policy
@@ -101,7 +106,18 @@ class SafetyCorrection:
     :param penalty: κ, the weight of the penalty on the proposal's normalised violation (0: none)
     """
 
-    def __init__(self, safety_layer: SafetyLayer | None = None, last_layer: bool = True, penalty: float = 0.0) -> None:
+    def __init__(
+        self,
+        safety_layer: SafetyLayer | None = None,
+        last_layer: bool = True,
+        penalty: float = 0.0,
+        penalty_scale: str = "constant",
+    ) -> None:
+        if penalty_scale not in PENALTY_SCALES:
+            raise ValueError(f"penalty_scale must be one of {PENALTY_SCALES}, got {penalty_scale!r}")
+        self.penalty_scale = penalty_scale
+        #: the penalty's scale in the last backward pass (1 unless ``penalty_scale="critic"``)
+        self.last_scale = 1.0
         if not (isinstance(penalty, int | float) and penalty >= 0 and np.isfinite(penalty)):
             raise ValueError(f"penalty must be a finite number >= 0, got {penalty!r}")
         self.last_layer = bool(last_layer)
@@ -160,11 +176,16 @@ class SafetyCorrection:
             return actions
         offset, g = self.rows(obs.detach().cpu().double().numpy())
         mu = actions.detach().cpu().double().numpy().reshape(len(offset), -1)
+        extra = None
         if self.penalty and pre_squash is not None and pre_squash.requires_grad:
             extra = self._penalty_gradient(mu, offset, g)
-            pre_squash.register_hook(lambda grad: grad + th.as_tensor(extra, dtype=grad.dtype, device=grad.device))
-        if not self.last_layer:
-            return actions
+        corrected = self._correct(actions, mu, offset, g) if self.last_layer else actions
+        if extra is not None:
+            self._add_penalty(corrected, pre_squash, extra)  # type: ignore[arg-type]
+        return corrected
+
+    def _correct(self, actions: th.Tensor, mu: np.ndarray, offset: np.ndarray, g: np.ndarray) -> th.Tensor:
+        """:return: the solver's actions, with the active set's Jacobian as their gradient when ``actions`` has one"""
         solved = solve_batch(mu, offset, g, -np.ones(mu.shape[1]), np.ones(mu.shape[1]), self.layer.mode)  # type: ignore[union-attr]
         if self.counting:
             self.proposals += len(mu)
@@ -173,6 +194,27 @@ class SafetyCorrection:
         if not actions.requires_grad:
             return executed
         return executed + self._project(actions - actions.detach(), g, solved.rows, solved.fixed)
+
+    def _add_penalty(self, corrected: th.Tensor, pre_squash: th.Tensor, extra: np.ndarray) -> None:
+        """
+        Add the penalty's gradient ``extra`` to that of ``pre_squash`` in the backward pass, times the critic's scale
+        (``penalty_scale="critic"``): the batch's mean ``‖∂loss/∂a‖`` times its size, read from the gradient that
+        reaches the corrected actions first.
+        """
+        scale = {"value": 1.0}
+        if self.penalty_scale == "critic":
+
+            def record(grad: th.Tensor) -> None:
+                scale["value"] = float(grad.detach().norm(dim=1).sum())
+
+            corrected.register_hook(record)
+
+        def add(grad: th.Tensor) -> th.Tensor:
+            self.last_scale = scale["value"]
+            self.last_penalty *= scale["value"]
+            return grad + th.as_tensor(scale["value"] * extra, dtype=grad.dtype, device=grad.device)
+
+        pre_squash.register_hook(add)
 
     def _project(self, y: th.Tensor, g: np.ndarray, rows: np.ndarray, fixed: np.ndarray) -> th.Tensor:
         """
@@ -231,4 +273,6 @@ class LastLayerCallback(BaseCallback):
     def _on_step(self) -> bool:
         if self._correction.penalty:
             self.logger.record("train/actor_penalty", self._correction.last_penalty)
+            if self._correction.penalty_scale == "critic":
+                self.logger.record("train/actor_penalty_scale", self._correction.last_scale)
         return True
