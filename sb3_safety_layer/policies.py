@@ -229,6 +229,7 @@ class _SafetyPolicyMixin:
     :param safety_margin: None for the model's calibrated margin, as the env's layer
     :param last_layer: the actor's output goes through the correction (else only ``actor_penalty`` acts)
     :param actor_penalty: κ, the weight of the penalty on the proposal beyond the linearised constraints
+    :param actor_penalty_scale: how κ is scaled, one of :data:`~sb3_safety_layer.last_layer.PENALTY_SCALES`
     :param kwargs: keyword arguments of the algorithm's policy
     """
 
@@ -246,15 +247,17 @@ class _SafetyPolicyMixin:
         safety_margin: float | list[float] | None = None,
         last_layer: bool = True,
         actor_penalty: float = 0.0,
+        actor_penalty_scale: str = "constant",
         **kwargs: Any,
     ):
-        self.correction = SafetyCorrection(last_layer=last_layer, penalty=actor_penalty)
+        self.correction = SafetyCorrection(last_layer=last_layer, penalty=actor_penalty, penalty_scale=actor_penalty_scale)
         self.safety_kwargs = dict(
             safety_model=safety_model,
             safety_mode=safety_mode,
             safety_margin=safety_margin,
             last_layer=last_layer,
             actor_penalty=actor_penalty,
+            actor_penalty_scale=actor_penalty_scale,
         )
         super().__init__(observation_space, action_space, lr_schedule, **kwargs)  # type: ignore[call-arg]
         if safety_model is not None:

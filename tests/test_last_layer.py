@@ -15,7 +15,7 @@ import sb3_safety_layer  # noqa: F401  (registers the envs)
 from sb3_safety_layer import SafetyLayer, SafetyLayerWrapper, SafetySignalModel
 from sb3_safety_layer.active_set import solve_batch
 from sb3_safety_layer.buffers import ExecutedActionReplayBuffer
-from sb3_safety_layer.last_layer import ConstraintObservationWrapper, LastLayerCallback, SafetyCorrection
+from sb3_safety_layer.last_layer import PENALTY_SCALES, ConstraintObservationWrapper, LastLayerCallback, SafetyCorrection
 from sb3_safety_layer.policies import SafeActor, SafePaperDDPGPolicy, SafeSACActor, SafeSACPolicy, SafeTD3Policy
 from sb3_safety_layer.projection import dalal_correction, qp_correction
 from sb3_safety_layer.training import algo_kwargs
@@ -137,6 +137,31 @@ def test_the_penalty_reaches_a_saturated_tanh():
     assert mu.grad is not None and mu.grad.abs().sum() > 0
     th.testing.assert_close(pre_squash.grad, mu.grad)
     assert correction.last_penalty == pytest.approx(float(excess.detach().norm(dim=1).mean()))
+
+
+def test_the_critic_scaled_penalty_pulls_as_hard_as_the_critic():
+    correction = _correction(penalty=0.5)
+    obs, actions = _inputs(correction)
+    leaf = th.atanh(actions).requires_grad_(True)
+    weights = th.linspace(1.0, 9.0, len(obs), dtype=th.float64)[:, None]  # the critic's pull, varying per sample
+
+    def gradient(with_penalty: bool) -> th.Tensor:
+        pre_squash = leaf * 1.0  # a fresh tensor: each forward pass hooks its own, as in training
+        executed = correction(obs, th.tanh(pre_squash), pre_squash if with_penalty else None)
+        return th.autograd.grad(-(weights * executed).sum(dim=1).mean(), leaf)[0]
+
+    critic_only = gradient(False)
+    pulls = {}
+    for scale in PENALTY_SCALES:
+        correction.penalty_scale = scale
+        pulls[scale] = (gradient(True) - critic_only, correction.last_scale, correction.last_penalty)
+    critic_norm = float((weights * th.ones(1, 3, dtype=th.float64)).norm(dim=1).mean())  # mean ‖∂Q/∂a‖
+    assert pulls["constant"][1] == 1.0 and pulls["critic"][1] == pytest.approx(critic_norm)
+    assert pulls["constant"][0].abs().sum() > 0
+    th.testing.assert_close(pulls["critic"][0], critic_norm * pulls["constant"][0])
+    assert pulls["critic"][2] == pytest.approx(critic_norm * pulls["constant"][2])
+    with pytest.raises(ValueError, match="penalty_scale"):
+        SafetyCorrection(penalty_scale="reward")
 
 
 def test_constraint_observation_appends_the_constraint_values():
