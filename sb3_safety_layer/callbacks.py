@@ -351,6 +351,27 @@ class SafetyMetricsCallback(BaseCallback):
             "infeasible": totals.infeasible,
         }
 
+    def get_state(self) -> dict[str, Any]:
+        """:return: the counts of the finished episodes, for :meth:`set_state` in a resumed run (at an episode's end)"""
+        return {
+            "num_episodes": self.num_episodes,
+            "cumulative_violations": self.cumulative_violations,
+            "episode_costs": list(self.episode_costs),
+            "episode_violations": list(self.episode_violations),
+            "finished": dataclasses.replace(self._finished),
+            "window": list(self._window),
+        }
+
+    def set_state(self, state: dict[str, Any]) -> None:
+        """
+        :param state: what :meth:`get_state` returned; the counts go on from there
+        """
+        self.num_episodes, self.cumulative_violations = state["num_episodes"], state["cumulative_violations"]
+        self.episode_costs, self.episode_violations = list(state["episode_costs"]), list(state["episode_violations"])
+        self._finished = dataclasses.replace(state["finished"])
+        self._window = deque(state["window"], maxlen=self._window.maxlen)
+        self._window_changed = True
+
     def summary_text(self) -> str:
         """
         :return: the summary of :meth:`summary` as one line
@@ -560,6 +581,7 @@ class EvaluationEpisodeCallback(BaseCallback):
         self.num_evaluations = 0
         self.cumulative_violations = 0
         self._started = False
+        self._seed_at = 0  # the evaluation whose reset is seeded (``seed + num_evaluations``)
 
     def _on_training_start(self) -> None:
         if not self._started:
@@ -602,7 +624,8 @@ class EvaluationEpisodeCallback(BaseCallback):
         """
         correction = self._actor_correction()
         corrected_before = correction.corrected if correction is not None else 0
-        obs, _ = self.eval_env.reset(seed=self.seed if self.num_evaluations == 0 else None)
+        seeded = self.seed is not None and self.num_evaluations == self._seed_at
+        obs, _ = self.eval_env.reset(seed=self.seed + self.num_evaluations if seeded else None)  # type: ignore[operator]
         discounted, undiscounted, discount, stats = 0.0, 0.0, 1.0, SafetyStats()
         done = False
         while not done:
@@ -616,6 +639,26 @@ class EvaluationEpisodeCallback(BaseCallback):
             done = terminated or truncated
         by_actor = correction.corrected - corrected_before if correction is not None else 0
         return discounted, undiscounted, stats, min(stats.interventions + by_actor, stats.steps)
+
+    def get_state(self) -> dict[str, int]:
+        """:return: the counts so far, for :meth:`set_state` in a resumed run"""
+        return {
+            "training_episodes": self.training_episodes,
+            "num_evaluations": self.num_evaluations,
+            "cumulative_violations": self.cumulative_violations,
+        }
+
+    def set_state(self, state: dict[str, int]) -> None:
+        """
+        Go on from a checkpoint: the counts of :meth:`get_state`, the CSV appended to (not written anew), and the
+        next evaluation's reset seeded with ``seed + num_evaluations``.
+
+        :param state: what :meth:`get_state` returned
+        """
+        self.training_episodes = state["training_episodes"]
+        self.num_evaluations = state["num_evaluations"]
+        self.cumulative_violations = state["cumulative_violations"]
+        self._started, self._seed_at = True, self.num_evaluations
 
     def _write(self, row: Iterable[Any], mode: str = "a") -> None:
         """
@@ -667,6 +710,16 @@ class TrajectoryRecorder(BaseCallback):
 
     def _on_training_end(self) -> None:
         self.save()
+
+    def get_state(self) -> dict[str, Any]:
+        """:return: the finished episodes, for :meth:`set_state` in a resumed run"""
+        return {"episodes": list(self.episodes)}
+
+    def set_state(self, state: dict[str, Any]) -> None:
+        """
+        :param state: what :meth:`get_state` returned; the episodes that end from now on follow those
+        """
+        self.episodes = list(state["episodes"])
 
     def save(self) -> None:
         """Write the finished episodes to :attr:`path`."""

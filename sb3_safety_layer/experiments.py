@@ -24,6 +24,7 @@ import numpy as np
 
 from sb3_safety_layer.callbacks import EVALUATION_COLUMNS, PAPER_GAMMA
 from sb3_safety_layer.info_keys import EPISODE_VIOLATIONS
+from sb3_safety_layer.model import SafetySignalModel
 from sb3_safety_layer.policies import PAPER_OU_DT
 from sb3_safety_layer.pretraining import pretrain_safety_model, pretrain_settings
 from sb3_safety_layer.results import (
@@ -64,6 +65,8 @@ METHODS: dict[str, Method] = {
     "safety_layer_executed_penalty": Method("qp", learning="executed", actor_penalty=DEFAULT_ACTOR_PENALTY),
     "safety_layer_penalty": Method("qp", correction_penalty=0.1),
 }
+#: Episodes between two checkpoints of a run, from which a cut-off run goes on (``train_agent(checkpoint_every=...)``)
+CHECKPOINT_EVERY = 20
 #: The paper's comparison: DDPG alone, with reward shaping, with the safety layer (learning through it, with the actor
 #: penalty: ``training.DEFAULT_LEARNING``; ``safety_layer`` is the layer with the critic on the proposed action).
 PAPER_METHODS = ("ddpg", "shaping", "safety_layer_last_penalty")
@@ -116,17 +119,26 @@ def run_one(run: Run) -> Path:
     """
     Train one run (pre-training its own seeded safety-signal model when the method needs one) in
     ``<folder>.partial``, then rename that to the run's folder: a run is in its folder only when it is complete.
+    A ``.partial`` folder of the same settings is resumed from its last checkpoint (every
+    :data:`CHECKPOINT_EVERY` episodes); one of other settings is started again.
 
     :param run: the run
     :return: its ``monitor.csv``
     """
     method = METHODS[run.method]
     partial = run.folder.with_name(run.folder.name + PARTIAL_SUFFIX)
-    shutil.rmtree(partial, ignore_errors=True)  # a run that was cut off starts again
+    settings = partial / "run.json"
+    if not (settings.is_file() and json.loads(settings.read_text()) == run.settings):
+        shutil.rmtree(partial, ignore_errors=True)
+        partial.mkdir(parents=True)
+        settings.write_text(json.dumps(run.settings, indent=1) + "\n")
     safety_model = None
     if method.mode is not None:
-        safety_model, _ = pretrain_safety_model(run.env_id, **pretrain_settings(run.env_id, seed=run.seed))
-        safety_model.save(partial / "safety_model.pt")
+        if (partial / "safety_model.pt").is_file():
+            safety_model = SafetySignalModel.load(partial / "safety_model.pt")
+        else:
+            safety_model, _ = pretrain_safety_model(run.env_id, **pretrain_settings(run.env_id, seed=run.seed))
+            safety_model.save(partial / "safety_model.pt")
     max_steps = gym.spec(run.env_id).max_episode_steps or 1000
     train_agent(
         run.env_id,
@@ -145,8 +157,8 @@ def run_one(run: Run) -> Path:
         noise_dt=run.noise_dt,
         record_trajectories=True,
         eval_episodes=True,
+        checkpoint_every=CHECKPOINT_EVERY,
     )
-    (partial / "run.json").write_text(json.dumps(run.settings, indent=1) + "\n")
     shutil.rmtree(run.folder, ignore_errors=True)  # an unfinished folder of an older layout
     partial.rename(run.folder)
     return run.folder / "monitor.csv"

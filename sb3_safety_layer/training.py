@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import json
+import pickle
+import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import gymnasium as gym
 import numpy as np
@@ -47,6 +50,7 @@ def make_env(
     shaping: bool = False,
     correction_penalty: float = 0.0,
     constraint_observation: bool = False,
+    append_monitor: bool = False,
 ) -> gym.Env:
     """
     The env of one method: ``Monitor`` (true reward and cost columns) inside, then reward shaping or the layer (and a
@@ -60,10 +64,14 @@ def make_env(
     :param correction_penalty: the weight of :class:`CorrectionPenaltyWrapper` around the layer, 0 for none
     :param constraint_observation: append ``c(s)`` to the observation (:class:`ConstraintObservationWrapper`), for
         a policy whose actor ends in the layer
+    :param append_monitor: append to ``monitor_file`` (a resumed run) instead of writing it anew
     :return: the env
     """
     env: gym.Env = Monitor(
-        gym.make(env_id), None if monitor_file is None else str(monitor_file), info_keywords=MONITOR_INFO_KEYWORDS
+        gym.make(env_id),
+        None if monitor_file is None else str(monitor_file),
+        info_keywords=MONITOR_INFO_KEYWORDS,
+        override_existing=not append_monitor,
     )
     if shaping:
         env = RewardShapingWrapper(env)
@@ -75,6 +83,13 @@ def make_env(
         env = CorrectionPenaltyWrapper(env, correction_penalty)
     if constraint_observation:
         env = ConstraintObservationWrapper(env)
+    return env
+
+
+def _find_monitor(env: gym.Env) -> Monitor:
+    """:return: the ``Monitor`` inside ``env``'s wrappers"""
+    while not isinstance(env, Monitor):
+        env = env.env  # type: ignore[attr-defined]
     return env
 
 
@@ -146,6 +161,84 @@ class EpisodeProgress(BaseCallback):
         return True
 
 
+#: The folder of a run's last checkpoint, inside its output folder (``train_agent(checkpoint_every=...)``)
+CHECKPOINT_FOLDER = "checkpoint"
+
+
+class Stateful(Protocol):
+    """A callback whose counts a resumed run restores."""
+
+    def get_state(self) -> dict[str, Any]: ...
+
+    def set_state(self, state: dict[str, Any]) -> None: ...
+
+
+class EpisodeCheckpoint(BaseCallback):
+    """
+    Every ``every`` finished episodes, save what resuming the run needs into ``folder``: the agent (its action noise
+    included), its replay buffer, the states of ``stateful`` callbacks, and in ``checkpoint.json`` the episodes and
+    steps so far and the monitor's elapsed time. It saves at the start of the step after the episode's end, once SB3
+    has stored the episode's last transition and trained on it; it writes a ``.tmp`` folder and renames it, so a
+    cut-off save leaves the previous checkpoint. One env only (episodes of several envs do not end together).
+
+    :param folder: the checkpoint's folder
+    :param every: episodes between two checkpoints (>= 1)
+    :param metrics: the run's :class:`SafetyMetricsCallback`, which counts the episodes
+    :param stateful: the callbacks whose state is saved, by name
+    :param monitor: the run's ``Monitor``, whose elapsed time is saved
+    """
+
+    def __init__(
+        self, folder: Path, every: int, metrics: SafetyMetricsCallback, stateful: dict[str, Stateful], monitor: Monitor
+    ) -> None:
+        super().__init__()
+        if isinstance(every, bool) or not isinstance(every, int) or every < 1:
+            raise ValueError(f"checkpoint_every must be an integer >= 1, got {every!r}")
+        self.folder, self.every, self.metrics, self.stateful, self.monitor = folder, every, metrics, stateful, monitor
+        self._due = False
+
+    def _on_training_start(self) -> None:
+        if self.training_env.num_envs != 1:
+            raise ValueError(f"checkpoints need one env, got {self.training_env.num_envs}")
+
+    def _on_step(self) -> bool:
+        if self.locals["dones"][0] and self.metrics.num_episodes % self.every == 0:
+            self._due = True
+        return True
+
+    def _on_rollout_start(self) -> None:
+        if self._due:
+            self._due = False
+            self.save()
+
+    def save(self) -> None:
+        """Write the checkpoint (to ``<folder>.tmp``, then renamed to ``folder``)."""
+        tmp = self.folder.with_name(self.folder.name + ".tmp")
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir(parents=True)
+        self.model.save(tmp / "model.zip")
+        self.model.save_replay_buffer(tmp / "replay_buffer.pkl")  # type: ignore[attr-defined]
+        with open(tmp / "callbacks.pkl", "wb") as file:
+            pickle.dump({name: callback.get_state() for name, callback in self.stateful.items()}, file)
+        info = {
+            "episodes": self.metrics.num_episodes,
+            "timesteps": self.num_timesteps,
+            "elapsed": time.time() - self.monitor.t_start,
+        }
+        (tmp / "checkpoint.json").write_text(json.dumps(info) + "\n")
+        shutil.rmtree(self.folder, ignore_errors=True)
+        tmp.rename(self.folder)
+
+
+def _keep_lines(path: Path, count: int) -> None:
+    """
+    :param path: a text file
+    :param count: how many of its first lines to keep (the rows a checkpoint covers); the rest is cut
+    """
+    lines = path.read_text().splitlines(keepends=True)
+    path.write_text("".join(lines[:count]))
+
+
 @dataclass
 class TrainingSummary:
     """What a training run did, read back from its ``monitor.csv``."""
@@ -183,6 +276,7 @@ def train_agent(
     actor_penalty: float | None = None,
     correction_penalty: float = 0.0,
     eval_episodes: bool = False,
+    checkpoint_every: int | None = None,
 ) -> TrainingSummary:
     """
     Train one agent; write ``monitor.csv`` and TensorBoard logs (``tb/``) into ``out``.
@@ -209,6 +303,11 @@ def train_agent(
     :param eval_episodes: after each training episode, one deterministic episode on a second env built like the
         training one, written to ``evaluation.csv`` (:class:`~sb3_safety_layer.callbacks.EvaluationEpisodeCallback`,
         the paper's protocol)
+    :param checkpoint_every: save a checkpoint into ``out/checkpoint`` every this many episodes
+        (:class:`EpisodeCheckpoint`), and go on from the one found there (the agent, its replay buffer, the counts of
+        the callbacks; ``monitor.csv`` and ``evaluation.csv`` cut back to the rows it covers). A resumed run's random
+        streams are reseeded with ``seed`` plus the episodes done, so it is not the uninterrupted run step for step.
+        The checkpoint is deleted when training ends. None: no checkpoints
     :return: the summary
     """
     if algo not in ALGOS:
@@ -231,31 +330,61 @@ def train_agent(
         correction_penalty=correction_penalty,
         constraint_observation=observes_constraints,
     )
-    env = make_env(env_id, out / "monitor.csv", **env_kwargs)
-    action_dim = int(np.prod(env.action_space.shape))  # type: ignore[arg-type]
-    kwargs = algo_kwargs(algo, action_dim, noise_dt, learning, actor_penalty)
-    agent = ALGOS[algo](env=env, seed=seed, tensorboard_log=str(out / "tb"), verbose=0, **kwargs)
+    checkpoint = out / CHECKPOINT_FOLDER
+    resumed = checkpoint_every is not None and (checkpoint / "checkpoint.json").is_file()
+    progress_so_far = json.loads((checkpoint / "checkpoint.json").read_text()) if resumed else {"episodes": 0}
+    states: dict[str, Any] = {}
+    if resumed:
+        states = pickle.loads((checkpoint / "callbacks.pkl").read_bytes())
+        _keep_lines(out / "monitor.csv", 2 + progress_so_far["episodes"])  # the header lines, then one row an episode
+        if eval_episodes:
+            _keep_lines(out / EVALUATION_FILE, 1 + states["evaluation"]["num_evaluations"])
+    env = make_env(env_id, out / "monitor.csv", append_monitor=resumed, **env_kwargs)
+    monitor = _find_monitor(env)
+    if resumed:
+        monitor.t_start = time.time() - progress_so_far["elapsed"]
+        agent = ALGOS[algo].load(checkpoint / "model.zip", env=env, tensorboard_log=str(out / "tb"), verbose=0)
+        agent.load_replay_buffer(checkpoint / "replay_buffer.pkl")  # type: ignore[attr-defined]
+        agent.set_random_seed(seed + progress_so_far["episodes"])
+        agent._last_obs = None  # type: ignore[assignment]  # a new episode starts
+    else:
+        action_dim = int(np.prod(env.action_space.shape))  # type: ignore[arg-type]
+        kwargs = algo_kwargs(algo, action_dim, noise_dt, learning, actor_penalty)
+        agent = ALGOS[algo](env=env, seed=seed, tensorboard_log=str(out / "tb"), verbose=0, **kwargs)
     callback = SafetyMetricsCallback(verbose=verbose)
     callbacks: list[BaseCallback] = [callback]
+    stateful: dict[str, Stateful] = {"metrics": callback}
     if observes_constraints:
         callbacks.append(LastLayerCallback())
     if max_episodes is not None:
-        callbacks.append(StopTrainingOnMaxEpisodes(max_episodes))
+        callbacks.append(StopTrainingOnMaxEpisodes(max_episodes - progress_so_far["episodes"]))
     if record_trajectories:
-        callbacks.append(TrajectoryRecorder(str(out / "trajectories.npz")))
+        stateful["trajectories"] = TrajectoryRecorder(str(out / "trajectories.npz"))
+        callbacks.append(stateful["trajectories"])  # type: ignore[arg-type]
     if progress is not None:
         callbacks.append(EpisodeProgress(callback, progress))
     eval_env = make_env(env_id, None, **env_kwargs) if eval_episodes else None
     if eval_env is not None:
-        callbacks.append(EvaluationEpisodeCallback(eval_env, out / EVALUATION_FILE, seed=seed))
+        stateful["evaluation"] = EvaluationEpisodeCallback(eval_env, out / EVALUATION_FILE, seed=seed)
+        callbacks.append(stateful["evaluation"])  # type: ignore[arg-type]
+    for name, state in states.items():
+        stateful[name].set_state(state)
+    if checkpoint_every is not None:
+        callbacks.append(EpisodeCheckpoint(checkpoint, checkpoint_every, callback, stateful, monitor))
     # One BLAS thread too: the last layer's batched model pass (numpy) took 23 ms instead of 1 ms with two OpenBLAS
     # threads on a machine whose other core trained another run.
     with threadpool_limits(1):
-        agent.learn(total_timesteps=timesteps, callback=callbacks, tb_log_name=algo)
+        agent.learn(
+            total_timesteps=timesteps - agent.num_timesteps,
+            callback=callbacks,
+            tb_log_name=algo,
+            reset_num_timesteps=not resumed,
+        )
     agent.save(out / "model.zip")
     env.close()
     if eval_env is not None:
         eval_env.close()
+    shutil.rmtree(checkpoint, ignore_errors=True)
     episodes = read_monitor(out / "monitor.csv")
     return TrainingSummary(
         episodes=len(episodes["r"]),

@@ -264,3 +264,35 @@ def test_the_summary_covers_every_method_in_the_folder(tmp_path: Path):
     summary = reproduce("Ball1D-v0", ["ddpg"], seeds=1, episodes=2, out=tmp_path)
     assert summary.splitlines()[-1].startswith("| Ball1D-v0 | shaping | 1 | 2 |")
     assert summary.splitlines()[-1].endswith("| 0 | – | – |")
+
+
+def test_a_cut_off_run_goes_on_from_its_checkpoint(tmp_path: Path, monkeypatch: pytest.MonkeyPatch):
+    from sb3_safety_layer.callbacks import EvaluationEpisodeCallback
+    from sb3_safety_layer.pretraining import pretrain_safety_model
+    from sb3_safety_layer.training import CHECKPOINT_FOLDER
+
+    model, _ = pretrain_safety_model("Ball1D-v0", n_steps=3000, epochs=5, seed=0)
+    settings = dict(safety_model=model, verbose=0, max_episodes=3, record_trajectories=True, eval_episodes=True)
+    evaluate = EvaluationEpisodeCallback._evaluate
+
+    def cut_at_the_third(self: EvaluationEpisodeCallback) -> None:
+        if self.training_episodes == 3:
+            raise KeyboardInterrupt("cut off")
+        evaluate(self)
+
+    monkeypatch.setattr(EvaluationEpisodeCallback, "_evaluate", cut_at_the_third)
+    with pytest.raises(KeyboardInterrupt):
+        train_agent("Ball1D-v0", "ddpg", 10_000, 0, tmp_path, checkpoint_every=2, **settings)
+    checkpoint = tmp_path / CHECKPOINT_FOLDER
+    saved = json.loads((checkpoint / "checkpoint.json").read_text())
+    assert saved["episodes"] == 2 and len(read_monitor(tmp_path / "monitor.csv")["r"]) == 3  # a row past it
+    monkeypatch.setattr(EvaluationEpisodeCallback, "_evaluate", evaluate)
+    summary = train_agent("Ball1D-v0", "ddpg", 10_000, 0, tmp_path, checkpoint_every=2, **settings)
+    episodes = read_monitor(tmp_path / "monitor.csv")
+    assert summary.episodes == 3 and len(episodes["r"]) == 3 and (np.diff(episodes["t"]) > 0).all()
+    assert [int(e) for e in read_evaluation(tmp_path / "evaluation.csv")["episode"]] == [0, 1, 2]
+    with np.load(tmp_path / "trajectories.npz") as data:
+        assert data["episode_lengths"].tolist() == [int(length) for length in episodes["l"]]
+    agent = DDPG.load(tmp_path / "model.zip")
+    assert agent.num_timesteps == int(episodes["l"].sum())
+    assert not checkpoint.exists()
