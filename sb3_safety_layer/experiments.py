@@ -50,6 +50,7 @@ class Method(NamedTuple):
     shaping: bool = False  # the reward-shaping baseline
     learning: str = "proposed"  # how the agent learns under the layer (training.LEARNING)
     actor_penalty: float = 0.0  # κ of the actor's penalty on proposals beyond the linearised constraints
+    actor_penalty_scale: str | None = None  # how κ is scaled (last_layer.PENALTY_SCALES); None: the policy's default
     correction_penalty: float = 0.0  # the weight of CorrectionPenaltyWrapper, 0 for none
 
 
@@ -61,8 +62,15 @@ METHODS: dict[str, Method] = {
     "safety_layer_dalal": Method("dalal"),
     "safety_layer_executed": Method("qp", learning="executed"),
     "safety_layer_last": Method("qp", learning="last_layer"),
-    "safety_layer_last_penalty": Method("qp", learning="last_layer", actor_penalty=DEFAULT_ACTOR_PENALTY),
-    "safety_layer_executed_penalty": Method("qp", learning="executed", actor_penalty=DEFAULT_ACTOR_PENALTY),
+    "safety_layer_last_penalty": Method(
+        "qp", learning="last_layer", actor_penalty=DEFAULT_ACTOR_PENALTY, actor_penalty_scale="constant"
+    ),
+    "safety_layer_last_scaled": Method(
+        "qp", learning="last_layer", actor_penalty=DEFAULT_ACTOR_PENALTY, actor_penalty_scale="critic"
+    ),
+    "safety_layer_executed_penalty": Method(
+        "qp", learning="executed", actor_penalty=DEFAULT_ACTOR_PENALTY, actor_penalty_scale="constant"
+    ),
     "safety_layer_penalty": Method("qp", correction_penalty=0.1),
 }
 #: Episodes between two checkpoints of a run, from which a cut-off run goes on (``train_agent(checkpoint_every=...)``)
@@ -151,6 +159,7 @@ def run_one(run: Run) -> Path:
         shaping=method.shaping,
         learning=method.learning,
         actor_penalty=method.actor_penalty,
+        actor_penalty_scale=method.actor_penalty_scale,
         correction_penalty=method.correction_penalty,
         verbose=0,
         max_episodes=run.episodes,

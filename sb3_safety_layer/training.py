@@ -108,6 +108,7 @@ def algo_kwargs(
     noise_dt: float = PAPER_OU_DT,
     learning: str = "proposed",
     actor_penalty: float = 0.0,
+    actor_penalty_scale: str | None = None,
 ) -> dict[str, Any]:
     """
     :param algo: ``ddpg``, ``td3`` or ``sac``
@@ -115,6 +116,8 @@ def algo_kwargs(
     :param noise_dt: time step of the Ornstein-Uhlenbeck noise of DDPG and TD3
     :param learning: how the agent learns under the layer, one of :data:`LEARNING`
     :param actor_penalty: κ, the weight of the actor's penalty on proposals beyond the linearised constraints
+    :param actor_penalty_scale: how κ is scaled (:data:`~sb3_safety_layer.last_layer.PENALTY_SCALES`); None: the
+        policy's default
     :return: the keyword arguments of the algorithm: the paper's for DDPG (and TD3, with two critics), SB3's for SAC;
         with ``last_layer`` or the penalty, a policy of :mod:`sb3_safety_layer.policies` that
         :class:`~sb3_safety_layer.last_layer.LastLayerCallback` binds to the env's layer
@@ -131,6 +134,8 @@ def algo_kwargs(
         kwargs["policy_kwargs"] = dict(
             kwargs.get("policy_kwargs", {}), last_layer=learning == "last_layer", actor_penalty=actor_penalty
         )
+        if actor_penalty_scale is not None:
+            kwargs["policy_kwargs"]["actor_penalty_scale"] = actor_penalty_scale
     return kwargs
 
 
@@ -274,6 +279,7 @@ def train_agent(
     progress: int | None = None,
     learning: str | None = None,
     actor_penalty: float | None = None,
+    actor_penalty_scale: str | None = None,
     correction_penalty: float = 0.0,
     eval_episodes: bool = False,
     checkpoint_every: int | None = None,
@@ -298,6 +304,8 @@ def train_agent(
         None: :data:`DEFAULT_LEARNING` with a layer, ``proposed`` without
     :param actor_penalty: κ, the weight of the actor's penalty on proposals beyond the linearised constraints
         (needs the layer); None: :data:`DEFAULT_ACTOR_PENALTY` with a layer, 0 without
+    :param actor_penalty_scale: how κ is scaled (:data:`~sb3_safety_layer.last_layer.PENALTY_SCALES`); None: the
+        policy's default
     :param correction_penalty: the weight of a penalty on the layer's corrections
         (:class:`~sb3_safety_layer.shaping.CorrectionPenaltyWrapper`), 0 for none
     :param eval_episodes: after each training episode, one deterministic episode on a second env built like the
@@ -349,7 +357,7 @@ def train_agent(
         agent._last_obs = None  # type: ignore[assignment]  # a new episode starts
     else:
         action_dim = int(np.prod(env.action_space.shape))  # type: ignore[arg-type]
-        kwargs = algo_kwargs(algo, action_dim, noise_dt, learning, actor_penalty)
+        kwargs = algo_kwargs(algo, action_dim, noise_dt, learning, actor_penalty, actor_penalty_scale)
         agent = ALGOS[algo](env=env, seed=seed, tensorboard_log=str(out / "tb"), verbose=0, **kwargs)
     callback = SafetyMetricsCallback(verbose=verbose)
     callbacks: list[BaseCallback] = [callback]
