@@ -190,14 +190,17 @@ class SafeActor(Actor):
         return self.correction(obs, th.tanh(pre_squash), pre_squash)
 
 
-class SafeSACActor(SACActor):
+class SquashedGaussianLastLayer:
     """
-    SAC's actor with the safety layer as its last layer, on the sampled (squashed) action; the log-probability is
-    that of the sample, as SB3 computes it (see :class:`~sb3_safety_layer.last_layer.SafetyCorrection`).
+    The safety layer as the last layer of a squashed-Gaussian actor (SAC's, TQC's: put this class first among the
+    bases), on the sampled (squashed) action; the log-probability is that of the sample, as SB3 computes it (see
+    :class:`~sb3_safety_layer.last_layer.SafetyCorrection`).
 
     :param correction: the differentiable correction
-    :param kwargs: keyword arguments of SB3's SAC ``Actor``
+    :param kwargs: keyword arguments of the actor
     """
+
+    action_dist: Any
 
     def __init__(self, *args: Any, correction: SafetyCorrection, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
@@ -205,15 +208,19 @@ class SafeSACActor(SACActor):
 
     def forward(self, obs: PyTorchObs, deterministic: bool = False) -> th.Tensor:
         assert isinstance(obs, th.Tensor), "the safety layer reads a flat observation"
-        return self.correction(obs, super().forward(obs, deterministic))
+        return self.correction(obs, super().forward(obs, deterministic))  # type: ignore[misc]
 
     def action_log_prob(self, obs: PyTorchObs) -> tuple[th.Tensor, th.Tensor]:
         assert isinstance(obs, th.Tensor), "the safety layer reads a flat observation"
-        actions, log_prob = super().action_log_prob(obs)
-        return self.correction(obs, actions, self.action_dist.gaussian_actions), log_prob  # type: ignore[attr-defined]
+        actions, log_prob = super().action_log_prob(obs)  # type: ignore[misc]
+        return self.correction(obs, actions, self.action_dist.gaussian_actions), log_prob
 
 
-class _SafetyPolicyMixin:
+class SafeSACActor(SquashedGaussianLastLayer, SACActor):
+    """SAC's actor with the safety layer as its last layer (:class:`SquashedGaussianLastLayer`)."""
+
+
+class SafetyPolicyMixin:
     """
     What the policies with the safety layer as the actor's last layer share: the correction, built from the
     safety-signal model before the networks, its settings saved with the policy.
@@ -297,19 +304,19 @@ class _SafetyPolicyMixin:
             self.correction.counting = False
 
 
-class SafeTD3Policy(_SafetyPolicyMixin, TD3Policy):
-    """TD3's (and DDPG's) policy whose actor ends in the safety layer (:class:`SafeActor`); see ``_SafetyPolicyMixin``."""
+class SafeTD3Policy(SafetyPolicyMixin, TD3Policy):
+    """TD3's (and DDPG's) policy whose actor ends in the safety layer (:class:`SafeActor`); see ``SafetyPolicyMixin``."""
 
     actor_class = SafeActor
 
 
-class SafePaperDDPGPolicy(_SafetyPolicyMixin, PaperDDPGPolicy):
-    """:class:`PaperDDPGPolicy` whose actor ends in the safety layer (:class:`SafeActor`); see ``_SafetyPolicyMixin``."""
+class SafePaperDDPGPolicy(SafetyPolicyMixin, PaperDDPGPolicy):
+    """:class:`PaperDDPGPolicy` whose actor ends in the safety layer (:class:`SafeActor`); see ``SafetyPolicyMixin``."""
 
     actor_class = SafeActor
 
 
-class SafeSACPolicy(_SafetyPolicyMixin, SACPolicy):
-    """SAC's policy whose actor ends in the safety layer (:class:`SafeSACActor`); see ``_SafetyPolicyMixin``."""
+class SafeSACPolicy(SafetyPolicyMixin, SACPolicy):
+    """SAC's policy whose actor ends in the safety layer (:class:`SafeSACActor`); see ``SafetyPolicyMixin``."""
 
     actor_class = SafeSACActor

@@ -9,12 +9,14 @@ import torch as th
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
+from sb3_contrib import TQC
 from stable_baselines3 import DDPG, SAC, TD3
 
 import sb3_safety_layer  # noqa: F401  (registers the envs)
 from sb3_safety_layer import SafetyLayer, SafetyLayerWrapper, SafetySignalModel
 from sb3_safety_layer.active_set import solve_batch
 from sb3_safety_layer.buffers import ExecutedActionReplayBuffer
+from sb3_safety_layer.contrib import SafeTQCActor, SafeTQCPolicy
 from sb3_safety_layer.last_layer import PENALTY_SCALES, ConstraintObservationWrapper, LastLayerCallback, SafetyCorrection
 from sb3_safety_layer.policies import SafeActor, SafePaperDDPGPolicy, SafeSACActor, SafeSACPolicy, SafeTD3Policy
 from sb3_safety_layer.projection import dalal_correction, qp_correction
@@ -190,11 +192,12 @@ def ball_model(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return path
 
 
-@pytest.mark.parametrize("algo", [DDPG, TD3, SAC])
+@pytest.mark.parametrize("algo", [DDPG, TD3, SAC, TQC])
 def test_the_last_layer_agent_executes_safe_actions_and_saves(algo: type, ball_model: Path, tmp_path: Path):
     model = SafetySignalModel.load(ball_model)
     env = _safe_env(model)
-    policy = SafeSACPolicy if algo is SAC else SafeTD3Policy
+    policy = {SAC: SafeSACPolicy, TQC: SafeTQCPolicy}.get(algo, SafeTD3Policy)
+    actor = {SAC: SafeSACActor, TQC: SafeTQCActor}.get(algo, SafeActor)
     agent = algo(
         policy,
         env,
@@ -204,7 +207,7 @@ def test_the_last_layer_agent_executes_safe_actions_and_saves(algo: type, ball_m
         train_freq=10,
         seed=0,
     )
-    assert isinstance(agent.actor, SafeSACActor if algo is SAC else SafeActor)
+    assert isinstance(agent.actor, actor)
     agent.learn(120)
     # the buffer holds the executed actions: they satisfy the layer's linearised constraints
     obs = agent.replay_buffer.observations[:120, 0]
