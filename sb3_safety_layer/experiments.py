@@ -65,6 +65,7 @@ METHODS: dict[str, Method] = {
     "safety_layer_last_penalty": Method(
         "qp", learning="last_layer", actor_penalty=DEFAULT_ACTOR_PENALTY, actor_penalty_scale="constant"
     ),
+    "safety_layer_last_penalty10": Method("qp", learning="last_layer", actor_penalty=10.0, actor_penalty_scale="constant"),
     "safety_layer_last_scaled": Method(
         "qp", learning="last_layer", actor_penalty=DEFAULT_ACTOR_PENALTY, actor_penalty_scale="critic"
     ),
