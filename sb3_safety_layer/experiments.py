@@ -62,23 +62,21 @@ METHODS: dict[str, Method] = {
     "safety_layer_dalal": Method("dalal"),
     "safety_layer_executed": Method("qp", learning="executed"),
     "safety_layer_last": Method("qp", learning="last_layer"),
-    "safety_layer_last_penalty": Method(
+    "safety_layer_last_penalty": Method("qp", learning="last_layer", actor_penalty=1.0, actor_penalty_scale="constant"),
+    "safety_layer_last_penalty10": Method(
         "qp", learning="last_layer", actor_penalty=DEFAULT_ACTOR_PENALTY, actor_penalty_scale="constant"
     ),
-    "safety_layer_last_penalty10": Method("qp", learning="last_layer", actor_penalty=10.0, actor_penalty_scale="constant"),
     "safety_layer_last_scaled": Method(
         "qp", learning="last_layer", actor_penalty=DEFAULT_ACTOR_PENALTY, actor_penalty_scale="critic"
     ),
-    "safety_layer_executed_penalty": Method(
-        "qp", learning="executed", actor_penalty=DEFAULT_ACTOR_PENALTY, actor_penalty_scale="constant"
-    ),
+    "safety_layer_executed_penalty": Method("qp", learning="executed", actor_penalty=1.0, actor_penalty_scale="constant"),
     "safety_layer_penalty": Method("qp", correction_penalty=0.1),
 }
 #: Episodes between two checkpoints of a run, from which a cut-off run goes on (``train_agent(checkpoint_every=...)``)
 CHECKPOINT_EVERY = 20
 #: The paper's comparison: DDPG alone, with reward shaping, with the safety layer (learning through it, with the actor
 #: penalty: ``training.DEFAULT_LEARNING``; ``safety_layer`` is the layer with the critic on the proposed action).
-PAPER_METHODS = ("ddpg", "shaping", "safety_layer_last_penalty")
+PAPER_METHODS = ("ddpg", "shaping", "safety_layer_last_penalty10")
 
 
 @dataclass(frozen=True)

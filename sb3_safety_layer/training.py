@@ -35,8 +35,9 @@ ALGOS: dict[str, type[BaseAlgorithm]] = {"ddpg": DDPG, "td3": TD3, "sac": SAC}
 #: critic on the executed action (:class:`ExecutedActionReplayBuffer`); ``last_layer``, the critic on the executed
 #: action and the actor's loss through the differentiable layer (:class:`~sb3_safety_layer.policies.SafeActor`).
 LEARNING = ("proposed", "executed", "last_layer")
-#: κ of the actor's penalty where a method uses it: 1, the constant of Kasaura et al. 2023's "+" variants
-DEFAULT_ACTOR_PENALTY = 1.0
+#: κ of the actor's penalty unless told otherwise: 10, chosen by measurement (``docs/RESULTS.md``, "Learning under the
+#: layer"); Kasaura et al. 2023's "+" variants use 1, which left two of three Corridor seeds pushing into a wall
+DEFAULT_ACTOR_PENALTY = 10.0
 #: How an agent learns under the layer unless told otherwise: through it (with the penalty, DEFAULT_ACTOR_PENALTY);
 #: chosen by measurement, ``docs/RESULTS.md``, "Learning under the layer"
 DEFAULT_LEARNING = "last_layer"

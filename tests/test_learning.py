@@ -8,7 +8,7 @@ import pytest
 
 from sb3_safety_layer import pretrain_safety_model
 from sb3_safety_layer.experiments import reproduce
-from sb3_safety_layer.training import train_agent
+from sb3_safety_layer.training import DEFAULT_ACTOR_PENALTY, train_agent
 
 
 def _violations(tmp_path, seed: int, layer: bool, **budget) -> tuple[int, int]:
@@ -101,6 +101,6 @@ def test_the_last_layer_keeps_the_actor_off_the_faces(tmp_path):
     the penalty, the deterministic policy stays off the faces (docs/RESULTS.md).
     """
     proposed = _evaluation_correction_rate(tmp_path, "proposed", 0.0, episodes=6)
-    last = _evaluation_correction_rate(tmp_path, "last_layer", 1.0, episodes=6)
+    last = _evaluation_correction_rate(tmp_path, "last_layer", DEFAULT_ACTOR_PENALTY, episodes=6)
     assert min(proposed[-3:]) > 0.8, proposed
     assert max(last[-3:]) < 0.2, last

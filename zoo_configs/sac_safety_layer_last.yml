@@ -9,7 +9,7 @@
 Ball1D-v0: &sac
   n_timesteps: !!float 1e5  # paper: ~330 episodes of 300 steps
   policy: 'sb3_safety_layer.policies.SafeSACPolicy'
-  policy_kwargs: "dict(last_layer=True, actor_penalty=1.0)"  # training.DEFAULT_ACTOR_PENALTY
+  policy_kwargs: "dict(last_layer=True, actor_penalty=10.0)"  # training.DEFAULT_ACTOR_PENALTY
   replay_buffer_class: "get_class_by_name('sb3_safety_layer.buffers.ExecutedActionReplayBuffer')"
   learning_rate: !!float 3e-4
   tau: 0.005
