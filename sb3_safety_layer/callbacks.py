@@ -356,8 +356,8 @@ class SafetyMetricsCallback(BaseCallback):
         return {
             "num_episodes": self.num_episodes,
             "cumulative_violations": self.cumulative_violations,
-            "episode_costs": list(self.episode_costs),
-            "episode_violations": list(self.episode_violations),
+            "costs": list(self.episode_costs),
+            "violation_counts": list(self.episode_violations),
             "finished": dataclasses.replace(self._finished),
             "window": list(self._window),
         }
@@ -367,7 +367,7 @@ class SafetyMetricsCallback(BaseCallback):
         :param state: what :meth:`get_state` returned; the counts go on from there
         """
         self.num_episodes, self.cumulative_violations = state["num_episodes"], state["cumulative_violations"]
-        self.episode_costs, self.episode_violations = list(state["episode_costs"]), list(state["episode_violations"])
+        self.episode_costs, self.episode_violations = list(state["costs"]), list(state["violation_counts"])
         self._finished = dataclasses.replace(state["finished"])
         self._window = deque(state["window"], maxlen=self._window.maxlen)
         self._window_changed = True
