@@ -3,11 +3,11 @@ The exact correction of a whole batch in array operations, with each sample's ac
 layer (:mod:`sb3_safety_layer.last_layer`) needs for its gradient, and what makes a batch cheap.
 
 For ``a* = argmin ½‖a - mu‖²  s.t.  offset_i + g_iᵀa <= 0,  low <= a <= high`` the KKT conditions are necessary
-and sufficient (a strictly convex QP). Each sample's active set is *guessed* (no row, the row of largest normalised
-violation, every violated row; each with the box components pushed past a bound held at it), the equality-
-constrained problem of the guess is solved for the whole batch at once, and the KKT conditions are checked: where
-they hold, the point is the exact optimum. The samples no guess solves go to daqp one by one
-(:func:`~sb3_safety_layer.projection.qp_correction`), whose multipliers give their active set.
+and sufficient (a strictly convex QP), so a guessed active set whose point meets them gives the exact optimum. Of the
+samples that need a correction, the whole batch first tries the closed form of one active row with the box
+(:func:`one_row`, the common case: 89 % of the corrections of random actions on Ball-3D); when many are left, a
+batched active-set search (:func:`_working_sets`) follows; the rest go to daqp one by one
+(:func:`~sb3_safety_layer.projection.solve_each`), whose multipliers give their active set.
 """
 
 from __future__ import annotations
@@ -16,14 +16,17 @@ from typing import NamedTuple
 
 import numpy as np
 
-from sb3_safety_layer.projection import dalal_correction, qp_correction
+from sb3_safety_layer.projection import EPS, all_finite, dalal_flat, final_check, needs_correction, solve_each
 
 # Working-set changes per sample before daqp takes over (each adds or drops one row).
 _MAX_CHANGES = 12
 # A working set is accepted when its KKT conditions hold to this (relative) tolerance.
 _KKT_TOL = 1e-9
 # Rows with g_iᵀg_i at most this cannot act (qp_correction's default eps): samples that violate one go to daqp.
-_EPS = 1e-8
+_EPS = EPS
+# The closed form of one active row runs for at least this many samples, the search for at least this many of those
+# it leaves (below, their numpy calls cost more than daqp's solves; measured in docs/safety_layer.md, "Speed").
+_CLOSED_MIN, _SEARCH_MIN = 3, 8
 
 
 class ActiveSet(NamedTuple):
@@ -35,6 +38,8 @@ class ActiveSet(NamedTuple):
     :param fixed: the components held at a bound of the box (B, d), bool
     :param infeasible: no point satisfies every row and the box (B,), bool
     :param daqp_calls: how many samples went to daqp
+    :param corrected: the samples that needed a correction (the others are returned unchanged)
+    :param values: ``offset + g a`` of every row at the returned actions (B, R)
     """
 
     action: np.ndarray
@@ -42,6 +47,8 @@ class ActiveSet(NamedTuple):
     fixed: np.ndarray
     infeasible: np.ndarray
     daqp_calls: int
+    corrected: list[int]
+    values: np.ndarray
 
 
 def with_box(offset: np.ndarray, g: np.ndarray, low: np.ndarray, high: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -98,8 +105,94 @@ def equality_point(mu: np.ndarray, offset: np.ndarray, g: np.ndarray, rows: np.n
 def inverse_norms(g: np.ndarray) -> np.ndarray:
     """:return: ``1 / ‖g_i‖`` of every row (B, R), 0 for the rows that cannot act (``g_iᵀg_i <= eps``)"""
     sq_norm = (g * g).sum(axis=2)
-    usable = sq_norm > _EPS
-    return np.where(usable, 1.0 / np.sqrt(np.where(usable, sq_norm, 1.0)), 0.0)
+    inv_norm = 1.0 / np.sqrt(np.maximum(sq_norm, _EPS))
+    inv_norm[sq_norm <= _EPS] = 0.0
+    return inv_norm
+
+
+def _tolerance(mu: np.ndarray, offset: np.ndarray, inv_norm: np.ndarray) -> np.ndarray:
+    """:return: each sample's absolute KKT tolerance (B, 1): ``_KKT_TOL`` relative to its actions and unit offsets"""
+    return _KKT_TOL * (1.0 + np.abs(mu).max(axis=1) + np.abs(offset * inv_norm).max(axis=1))[:, None]
+
+
+def one_row(
+    mu: np.ndarray, offset: np.ndarray, g: np.ndarray, values: np.ndarray, low: np.ndarray, high: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """
+    The corrections a closed form answers exactly, for a whole batch at once: one active row, with the box. The row
+    is that of Eq. (8)-(9) of Dalal et al. 2018 (the largest ``λ_i = v_i / g_iᵀg_i``); the components it pushes past
+    the box are held at their bounds and λ is recomputed on the others (no row crossed: λ = 0, the box alone). An
+    answer is kept where the KKT conditions hold, where it is the exact QP's optimum; the others are left to a solver.
+
+    >>> import numpy as np
+    >>> mu, g = np.array([[2.0, 0.5], [1.0, 1.0]]), np.array([[[1.0, 1.0]], [[1.0, 1.0]]])  # a_0 + a_1 <= 1
+    >>> action, rows, fixed, settled = one_row(mu, -np.ones((2, 1)), g, np.array([[1.5], [1.0]]), -np.ones(2), np.ones(2))
+    >>> action  # the first pushed past a_0 = 1: held there, the row met by a_1 alone
+    array([[1. , 0. ],
+           [0.5, 0.5]])
+    >>> fixed.tolist(), settled.tolist()
+    ([[True, False], [False, False]], [True, True])
+
+    :param mu: the proposed actions (n, d), finite, float64
+    :param offset: ``c + h + margin`` of every row (n, R)
+    :param g: the rows' gradients (n, R, d)
+    :param values: ``offset + g mu`` (n, R)
+    :param low: the lower bound of the box (d,)
+    :param high: the upper bound (d,)
+    :return: the actions (n, d), the active row (n, R), the components held at a bound (n, d), all bool, and which
+        samples the closed form settled (n,)
+    """
+    inv_norm = inverse_norms(g)
+    lam_rows = np.maximum(values, 0.0) * inv_norm * inv_norm
+    picked = np.arange(len(mu)), lam_rows.argmax(axis=1)
+    row, lam = g[picked], lam_rows[picked]
+    action = mu - lam[:, None] * row
+    tol = _tolerance(mu, offset, inv_norm)
+    settled = ((offset + (g @ action[:, :, None])[:, :, 0]) * inv_norm <= tol).all(axis=1)
+    held = (action < low) | (action > high)  # none: the action is inside the box, and its KKT conditions are the rows'
+    if held.any():
+        action, lam, held, box_ok = _held_at_bounds(mu, values[picked], row, action, held, low, high, tol)
+        settled = ((offset + (g @ action[:, :, None])[:, :, 0]) * inv_norm <= tol).all(axis=1) & box_ok
+    if not inv_norm.all():
+        settled &= ~((inv_norm == 0) & (values > 0)).any(axis=1)  # a row that cannot act is crossed: the solver's answer
+    rows = np.zeros(values.shape, dtype=bool)
+    rows[picked] = lam > 0
+    return action, rows, held, settled
+
+
+def _held_at_bounds(
+    mu: np.ndarray,
+    value: np.ndarray,
+    row: np.ndarray,
+    action: np.ndarray,
+    held: np.ndarray,
+    low: np.ndarray,
+    high: np.ndarray,
+    tol: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """
+    One active row with the box: the components that ``mu - λ g`` pushes past the box held at their bounds, λ
+    recomputed so that the row holds with the others, ``λ = (v + g_heldᵀ(bound - mu)) / ‖g_free‖²``.
+
+    :param mu: the proposed actions (n, d)
+    :param value: the row's value at mu (n,)
+    :param row: its gradient (n, d)
+    :param action: ``mu - λ g`` (n, d)
+    :param held: the components outside the box (n, d)
+    :param low: the lower bound (d,)
+    :param high: the upper bound (d,)
+    :param tol: the KKT tolerance (n, 1)
+    :return: the actions, λ, the components held with a positive multiplier, and whether the box's KKT conditions
+        hold (the free components inside the box, the held ones' multipliers >= 0)
+    """
+    bound = np.clip(action, low, high)
+    excess = value + (row * np.where(held, bound - mu, 0.0)).sum(axis=1)  # the row's value with the held part fixed
+    free_norm = (row * row * ~held).sum(axis=1)
+    lam = np.where((excess > 0) & (free_norm > _EPS), excess / np.where(free_norm > _EPS, free_norm, 1.0), 0.0)
+    action = np.where(held, bound, mu - lam[:, None] * row)
+    multiplier = (mu - action - lam[:, None] * row) * np.where(action >= high, 1.0, -1.0)  # the box's, where held
+    box_ok = ((action >= low - tol) & (action <= high + tol) & ((multiplier >= -tol) | ~held)).all(axis=1)
+    return action, lam, held & (multiplier > 0), box_ok
 
 
 def _working_sets(mu: np.ndarray, offset: np.ndarray, g: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -111,7 +204,7 @@ def _working_sets(mu: np.ndarray, offset: np.ndarray, g: np.ndarray) -> tuple[np
     """
     size = len(mu)
     inv_norm = inverse_norms(g)
-    tol = _KKT_TOL * (1.0 + np.abs(mu).max(axis=1) + np.abs(offset * inv_norm).max(axis=1))[:, None]
+    tol = _tolerance(mu, offset, inv_norm)
     rows = np.zeros(offset.shape, dtype=bool)
     point, multipliers = mu.copy(), np.zeros(offset.shape)
     done = np.zeros(size, dtype=bool)
@@ -131,6 +224,75 @@ def _working_sets(mu: np.ndarray, offset: np.ndarray, g: np.ndarray) -> tuple[np
     return point, multipliers, done
 
 
+def _search(
+    mu: np.ndarray, offset: np.ndarray, g: np.ndarray, values: np.ndarray, low: np.ndarray, high: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """
+    :func:`_working_sets` on the rows and the box, for a batch of samples that all need a correction.
+
+    :return: the actions (n, d), the active rows (n, R), the components held at a bound (n, d), and which samples
+        reached the KKT conditions (n,)
+    """
+    r, d = offset.shape[1], mu.shape[1]
+    point, multipliers, done = _working_sets(mu, *with_box(offset, g, low, high))
+    done &= ~((inverse_norms(g) == 0) & (values > 0)).any(axis=1)  # a row that cannot act: the solver's answer
+    fixed = (multipliers[:, r : r + d] > 0) | (multipliers[:, r + d :] > 0)
+    return point, multipliers[:, :r] > 0, fixed, done
+
+
+def _by_daqp(
+    mu: np.ndarray,
+    offset: np.ndarray,
+    g: np.ndarray,
+    values: np.ndarray,
+    low: np.ndarray,
+    high: np.ndarray,
+    index: list[int],
+    soft_weight: float | None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """:return: the actions of the samples ``index`` by daqp, their active rows, bounds reached and infeasibility flags"""
+    action, multipliers, infeasible = solve_each(mu, offset, g, values, low, high, index, soft_weight=soft_weight)
+    return action, multipliers > 0, (action <= low) | (action >= high), infeasible
+
+
+def _correct(
+    mu: np.ndarray,
+    offset: np.ndarray,
+    g: np.ndarray,
+    values: np.ndarray,
+    low: np.ndarray,
+    high: np.ndarray,
+    soft_weight: float | None,
+    few_to_daqp: bool,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, int]:
+    """
+    The exact QP for samples that all need a correction: the closed form of :func:`one_row` for the whole batch, the
+    search of :func:`_working_sets` for what it leaves, and daqp for the rest, one by one.
+
+    :param few_to_daqp: skip the closed form for fewer than ``_CLOSED_MIN`` samples and the search for fewer than
+        ``_SEARCH_MIN`` (their numpy calls on a tiny batch cost more than daqp's solves; the points are the same)
+    :return: their actions (not yet clipped), active rows, held components, infeasibility flags and daqp calls
+    """
+    n = len(mu)
+    if few_to_daqp and n < _CLOSED_MIN:
+        return (*_by_daqp(mu, offset, g, values, low, high, list(range(n)), soft_weight), n)
+    action, rows = np.empty(mu.shape), np.zeros(values.shape, dtype=bool)
+    fixed, infeasible = np.zeros(mu.shape, dtype=bool), np.zeros(n, dtype=bool)
+    todo = np.arange(n)
+    for stage, least in ((one_row, _CLOSED_MIN), (_search, _SEARCH_MIN)):
+        if not len(todo) or (few_to_daqp and len(todo) < least):
+            continue
+        point, active, held, done = stage(mu[todo], offset[todo], g[todo], values[todo], low, high)
+        solved = todo[done]
+        action[solved], rows[solved], fixed[solved] = point[done], active[done], held[done]
+        todo = todo[~done]
+    if len(todo):
+        action[todo], rows[todo], fixed[todo], infeasible[todo] = _by_daqp(
+            mu, offset, g, values, low, high, todo.tolist(), soft_weight
+        )
+    return action, rows, fixed, infeasible, len(todo)
+
+
 def solve_batch(
     mu: np.ndarray,
     offset: np.ndarray,
@@ -138,13 +300,18 @@ def solve_batch(
     low: np.ndarray,
     high: np.ndarray,
     mode: str = "qp",
+    soft_weight: float | None = None,
+    few_to_daqp: bool = False,
 ) -> ActiveSet:
     """
-    The safety layer's correction of a batch, with each sample's active set.
+    The safety layer's correction of a batch, with each sample's active set: one feasibility test for the batch, and
+    a solve for the samples that need it.
 
     ``"qp"``: the exact ``argmin ½‖a - mu‖²  s.t.  offset + g a <= 0,  low <= a <= high`` (the same point as
-    :func:`~sb3_safety_layer.projection.qp_correction`, including its answer on infeasible samples); ``"dalal"``: the
-    paper's closed form, Eq. (8)-(9) of Dalal et al. 2018, then clipped to the box.
+    :func:`~sb3_safety_layer.projection.qp_correction`, including its answer on infeasible samples, with its
+    ``soft_weight``); ``"dalal"``: the paper's closed form, Eq. (8)-(9) of Dalal et al. 2018, then clipped to the box.
+    The inputs are trusted (checked where they entered); the result passes
+    :func:`~sb3_safety_layer.projection.final_check`: finite and inside the box.
 
     >>> import numpy as np
     >>> mu, g = np.array([[1.0, 1.0]]), np.array([[[1.0, 0.0], [0.0, 1.0]]])  # two faces, both crossed
@@ -157,30 +324,39 @@ def solve_batch(
     :param low: the lower bound of the box (d,)
     :param high: the upper bound (d,)
     :param mode: ``"qp"`` or ``"dalal"``
-    :return: the actions, the active rows, the fixed components, the infeasibility flags and the daqp calls
+    :param soft_weight: ``"qp"``: None, or the L1 weight of infeasible samples (see
+        :func:`~sb3_safety_layer.projection.qp_correction`)
+    :param few_to_daqp: ``"qp"``: send a handful of samples to daqp directly (fewer than ``_CLOSED_MIN`` needing a
+        correction, fewer than ``_SEARCH_MIN`` left for the search), cheaper than numpy calls on a tiny batch; the
+        runtime layer's choice. The points are the same either way
+    :return: the actions (a new array), the active rows, the fixed components, the infeasibility flags, the daqp
+        calls, the corrected samples and the rows' values at the actions
+    :raises ValueError: the rows of a sample that needs a correction are not finite
     """
-    if mode == "dalal":
-        closed = dalal_correction(mu, offset, g)
-        action = np.clip(np.asarray(closed.action), low, high)
-        fixed = action != closed.action
-        return ActiveSet(action, np.asarray(closed.multipliers) > 0, fixed, np.asarray(closed.infeasible), 0)
-    r, d = offset.shape[1], mu.shape[1]
-    action, rows = mu.copy(), np.zeros(offset.shape, dtype=bool)
-    fixed, infeasible = np.zeros(mu.shape, dtype=bool), np.zeros(len(mu), dtype=bool)
     values = offset + (g @ mu[:, :, None])[:, :, 0]
-    todo = np.flatnonzero((values > 0).any(axis=1) | (mu < low).any(axis=1) | (mu > high).any(axis=1))
-    if todo.size:
-        point, multipliers, done = _working_sets(mu[todo], *with_box(offset[todo], g[todo], low, high))
-        done &= ~((inverse_norms(g[todo]) == 0) & (values[todo] > 0)).any(axis=1)  # a row that cannot act: daqp's answer
-        solved = todo[done]
-        action[solved] = np.clip(point[done], low, high)
-        rows[solved] = multipliers[done, :r] > 0
-        fixed[solved] = (multipliers[done, r : r + d] > 0) | (multipliers[done, r + d :] > 0)
-        todo = todo[~done]
-    for i in todo.tolist():
-        correction = qp_correction(mu[i], offset[i], g[i], low, high)
-        action[i] = correction.action
-        rows[i] = np.asarray(correction.multipliers) > 0
-        fixed[i] = (action[i] <= low) | (action[i] >= high)
-        infeasible[i] = bool(correction.infeasible)
-    return ActiveSet(action, rows, fixed, infeasible, len(todo))
+    todo = needs_correction(values, mu, low, high)
+    if not todo:
+        no = np.zeros(values.shape, dtype=bool)
+        return ActiveSet(mu.copy(), no, np.zeros(mu.shape, dtype=bool), np.zeros(len(mu), dtype=bool), 0, [], values)
+    every = len(todo) == len(mu)  # a single env's correcting step: no subset to take
+    index = slice(None) if every else np.array(todo)
+    sub = (mu, offset, g, values) if every else (mu[index], offset[index], g[index], values[index])
+    if not all_finite(sub[3]):
+        raise ValueError(
+            "the linearised constraints are not finite (NaN or inf in the offsets or gradients: check the observations, "
+            "the constraint values and the safety-signal model)"
+        )
+    if mode == "dalal":
+        action_, multipliers, infeasible_ = dalal_flat(sub[0], sub[2], sub[3])
+        rows_, fixed_, calls = multipliers > 0, (action_ < low) | (action_ > high), 0
+    else:
+        action_, rows_, fixed_, infeasible_, calls = _correct(*sub, low, high, soft_weight, few_to_daqp)
+    action_ = final_check(action_, low, high)
+    if every:
+        values = offset + (g @ action_[:, :, None])[:, :, 0]
+        return ActiveSet(action_, rows_, fixed_, infeasible_, calls, todo, values)
+    rows, fixed = np.zeros(values.shape, dtype=bool), np.zeros(mu.shape, dtype=bool)
+    action, values, infeasible = mu.copy(), values.copy(), np.zeros(len(mu), dtype=bool)
+    action[index], rows[index], fixed[index], infeasible[index] = action_, rows_, fixed_, infeasible_
+    values[index] = sub[1] + (sub[2] @ action_[:, :, None])[:, :, 0]
+    return ActiveSet(action, rows, fixed, infeasible, calls, todo, values)

@@ -12,18 +12,23 @@ active constraints and with the action box.
 Both functions are batched over leading dimensions (``action`` (..., d), ``c`` (..., K), ``g`` (..., K, d);
 leading dimensions broadcast), take numpy arrays or torch tensors and return the kind of ``action`` (torch:
 same dtype and device). They compute in numpy float64 and are **not differentiable**: tensors are detached.
+
+Each public function checks its inputs once, where they enter; the solve behind it (:func:`solve_each`, which the
+batched layer of :mod:`sb3_safety_layer.active_set` calls too) trusts checked float64 arrays, and one final check
+(:func:`final_check`) guards every result: no NaN, nothing outside the box.
 """
 
 import math
 import threading
 from functools import lru_cache
+from operator import le
 from typing import NamedTuple
 
 import daqp
 import numpy as np
 import torch as th
 
-__all__ = ["Correction", "dalal_correction", "is_feasible", "qp_correction"]
+__all__ = ["Correction", "dalal_correction", "qp_correction"]
 
 ArrayLike = np.ndarray | th.Tensor
 
@@ -31,9 +36,11 @@ ArrayLike = np.ndarray | th.Tensor
 _OPTIMAL = 1
 # Iteration cap of each daqp call (an active-set iteration adds or drops one row; a few dozen suffice here).
 _ITER_LIMIT = 1000
-# Up to this many values, the input checks run on Python floats (cheaper than numpy's reductions on tiny arrays).
+# Up to this many values, checks run on Python floats (cheaper than numpy's reductions on tiny arrays).
 _SMALL = 16
 _FLOAT64 = np.dtype(np.float64)
+#: The defaults of :func:`qp_correction`: the degeneracy threshold on ``g_iᵀg_i`` and the relative feasibility tolerance.
+EPS, TOL = 1e-8, 1e-9
 
 
 class Correction(NamedTuple):
@@ -52,7 +59,7 @@ class Correction(NamedTuple):
 
 
 class _Batch(NamedTuple):
-    """The inputs as float64 numpy arrays, flattened to one batch dimension B."""
+    """The checked inputs as float64 numpy arrays, flattened to one batch dimension B."""
 
     mu: np.ndarray  # (B, d)
     c: np.ndarray  # (B, K)
@@ -63,16 +70,21 @@ class _Batch(NamedTuple):
     lead: tuple[int, ...]
 
 
-class _Box(NamedTuple):
-    """One sample's action bounds, -inf / +inf where unbounded."""
-
-    low: np.ndarray  # (d,)
-    high: np.ndarray  # (d,)
-
-
 # ---------------------------------------------------------------------------------------------------------
-# Inputs and outputs
+# Inputs: checked once, where they enter
 # ---------------------------------------------------------------------------------------------------------
+
+
+def _check_settings(eps: float, tol: float, soft_weight: float | None = None) -> None:
+    """
+    :param eps: the degeneracy threshold, >= 0
+    :param tol: the relative feasibility tolerance, >= 0
+    :param soft_weight: None or > 0
+    """
+    if not (eps >= 0 and tol >= 0):
+        raise ValueError(f"expected eps >= 0 and tol >= 0, got eps={eps}, tol={tol}")
+    if soft_weight is not None and not soft_weight > 0:
+        raise ValueError(f"soft_weight must be None or > 0, got {soft_weight}")
 
 
 def _as_float64(x: ArrayLike | float, name: str) -> np.ndarray:
@@ -180,9 +192,25 @@ def all_finite(x: np.ndarray) -> bool:
     return math.isfinite(total) or bool(np.isfinite(x).all())  # a sum of finite values may overflow
 
 
+def _check_values(mu: np.ndarray, c: np.ndarray, g: np.ndarray, values: np.ndarray) -> None:
+    """
+    Raise ``ValueError`` for NaN or inf in action, c or g, and for values that overflow float64. Any NaN or inf
+    input makes some ``c_i + g_iᵀmu`` non-finite, so the values alone are tested unless they fail (or K = 0).
+
+    :param mu: the action(s)
+    :param c: the constraint values
+    :param g: the constraint gradients
+    :param values: ``c + g mu``
+    """
+    if c.shape[-1] == 0 or not all_finite(values):
+        _check_finite({"action": mu, "c": c, "g": g})
+        if not all_finite(values):
+            raise ValueError("inputs too large: c + g action overflows float64")
+
+
 def _flatten(action: ArrayLike, c: ArrayLike, g: ArrayLike, low: ArrayLike | None, high: ArrayLike | None) -> _Batch:
     """
-    Convert the inputs, check their shapes and flatten them to one batch dimension (see :func:`_validate`).
+    Convert and check the inputs (shapes, finite values, the box) and flatten them to one batch dimension.
 
     :param action: the action mu (..., d)
     :param c: the constraint values (..., K)
@@ -202,6 +230,8 @@ def _flatten(action: ArrayLike, c: ArrayLike, g: ArrayLike, low: ArrayLike | Non
     mu, c_, g_ = mu.reshape(size, d), c_.reshape(size, k), g_.reshape(size, k, d)
     low_, high_ = _flat_bound(low_, lead, d), _flat_bound(high_, lead, d)
     values = c_ + (g_ @ mu[:, :, None])[:, :, 0]
+    _check_values(mu, c_, g_, values)
+    _check_bounds(low_, high_)
     return _Batch(mu, c_, g_, values, low_, high_, lead)
 
 
@@ -219,72 +249,84 @@ def _flat_bound(bound: np.ndarray | None, lead: tuple[int, ...], d: int) -> np.n
     return np.broadcast_to(bound, (*lead, d)).reshape(-1, d)
 
 
-def _validate(
-    mu: np.ndarray, c: np.ndarray, g: np.ndarray, values: np.ndarray, low: np.ndarray | None, high: np.ndarray | None
-) -> None:
+def _is_single(action: object, c: object, g: object, low: object, high: object) -> bool:
     """
-    Raise ``ValueError`` for NaN or inf in action, c or g (they make some ``c + g mu`` non-finite), for values
-    that overflow float64, and for an invalid box.
-
-    :param mu: the action(s)
-    :param c: the constraint values
-    :param g: the constraint gradients
-    :param values: ``c + g mu``
-    :param low: the lower bound or None
-    :param high: the upper bound or None
+    :return: whether the inputs are one sample of float64 numpy arrays, ``action`` (d,), ``c`` (K,), ``g`` (K, d)
+        with d, K >= 1 and each bound None or (d,): served without flattening
     """
-    if c.shape[-1] == 0 or not all_finite(values):
-        _check_finite({"action": mu, "c": c, "g": g})
-        if not all_finite(values):
-            raise ValueError("inputs too large: c + g action overflows float64")
-    _check_bounds(low, high)
-
-
-def is_feasible(values: np.ndarray, action: np.ndarray, low: np.ndarray | None = None, high: np.ndarray | None = None) -> bool:
-    """
-    The test of the fast path: every constraint value ``c_i + g_iᵀa <= 0`` and every action inside the box, so that
-    the actions need no correction. NaN and infinite values fail it.
-
-    :param values: the constraint values at the actions, ``c + g a``, shape (..., K)
-    :param action: the actions, float64, shape (..., d)
-    :param low: the lower bound, shape (d,) or the shape of ``action``, or None
-    :param high: the upper bound, shape (d,) or the shape of ``action``, or None
-    :return: whether every action can be executed unchanged
-    """
-    if values.size == 0:
+    if not (type(action) is np.ndarray and type(c) is np.ndarray and type(g) is np.ndarray):
         return False
-    if values.size <= _SMALL and action.size <= _SMALL and (low is None or low.ndim == 1) and (high is None or high.ndim == 1):
-        vs = values.ravel().tolist()
-        if not (max(vs) <= 0.0 and math.isfinite(sum(vs))):  # the sum catches NaN and -inf
+    if not (action.dtype is c.dtype is g.dtype is _FLOAT64 and g.shape == (*c.shape, *action.shape) and g.size):
+        return False
+    for bound in (low, high):
+        if bound is not None and not (type(bound) is np.ndarray and bound.dtype is _FLOAT64 and bound.shape == action.shape):
             return False
-        d = action.shape[-1]
-        lows = (-math.inf,) * d if low is None else low.tolist()
-        highs = (math.inf,) * d if high is None else high.tolist()
-        if action.ndim == 1:
-            return all(lo <= x <= hi for lo, x, hi in zip(lows, action.tolist(), highs, strict=True))
-        return all(lo <= x <= hi for row in action.reshape(-1, d).tolist() for lo, x, hi in zip(lows, row, highs, strict=True))
-    if not (values.max() <= 0 and values.min() > -np.inf):
-        return False
-    return (low is None or bool((action >= low).all())) and (high is None or bool((action <= high).all()))
+    return True
 
 
-def needs_correction(values: np.ndarray, action: np.ndarray, low: np.ndarray | None, high: np.ndarray | None) -> np.ndarray:
+@lru_cache(maxsize=64)
+def _unbounded(d: int, sign: float) -> np.ndarray:
+    """:return: the bound of d unbounded variables, ``sign · inf`` (cached, read-only)"""
+    bound = np.full(d, sign * np.inf)
+    bound.flags.writeable = False
+    return bound
+
+
+def _box(low: np.ndarray | None, high: np.ndarray | None, d: int) -> tuple[np.ndarray, np.ndarray]:
+    """:return: the bounds, -inf / +inf where None"""
+    return (_unbounded(d, -1.0) if low is None else low), (_unbounded(d, 1.0) if high is None else high)
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Which samples need a correction; the final check
+# ---------------------------------------------------------------------------------------------------------
+
+
+def needs_correction(values: np.ndarray, action: np.ndarray, low: np.ndarray, high: np.ndarray) -> list[int]:
     """
-    The samples of a batch that need a correction: some constraint value ``c_i + g_iᵀa`` above 0 (or NaN), or the
-    action outside the box.
+    The feasibility test of a batch: the samples whose action some constraint value ``c_i + g_iᵀa`` above 0 (or
+    NaN, or infinite) or the box rejects. The others can be executed unchanged.
 
     :param values: the constraint values at the actions, shape (B, K)
     :param action: the actions, shape (B, d)
-    :param low: the lower bound, broadcastable to (B, d), or None
-    :param high: the upper bound, broadcastable to (B, d), or None
-    :return: shape (B,), bool
+    :param low: the lower bound, (d,) or (B, d), -inf where unbounded
+    :param high: the upper bound, (d,) or (B, d), +inf where unbounded
+    :return: the indices of the samples that need a correction, ascending
     """
-    need = np.logical_not((values <= 0.0).all(axis=1))
+    if values.size <= _SMALL and action.size <= _SMALL and low.ndim == high.ndim == 1:
+        lows, highs, todo = low.tolist(), high.tolist(), []
+        for i, (vs, xs) in enumerate(zip(values.tolist(), action.tolist(), strict=True)):
+            # the sum catches NaN and -inf; map(le, ...) is the cheapest comparison of short lists
+            if not (
+                max(vs, default=0.0) <= 0.0 and math.isfinite(sum(vs)) and all(map(le, lows, xs)) and all(map(le, xs, highs))
+            ):
+                todo.append(i)
+        return todo
+    safe = ((values <= 0.0) & (values > -np.inf)).all(axis=1) & (action >= low).all(axis=1) & (action <= high).all(axis=1)
+    return np.flatnonzero(~safe).tolist()
+
+
+def final_check(
+    action: np.ndarray, low: np.ndarray | None, high: np.ndarray | None, multipliers: np.ndarray | None = None
+) -> np.ndarray:
+    """
+    The one guarantee of every correction: nothing NaN or infinite, nothing outside the box (daqp meets the bounds
+    to its tolerance: the action is clipped to them, in place).
+
+    :param action: the corrected actions (..., d), owned by the caller
+    :param low: the lower bound, broadcastable to the actions, or None
+    :param high: the upper bound, or None
+    :param multipliers: the multipliers returned with the actions, or None
+    :return: the actions, inside the box
+    :raises ValueError: a NaN or inf, which only float64 overflow of extreme (finite) inputs can produce
+    """
+    if not (all_finite(action) and (multipliers is None or all_finite(multipliers))):
+        raise ValueError("inputs too large: the correction overflows float64")
     if low is not None:
-        need |= (action < low).any(axis=1)
+        np.maximum(action, low, out=action)
     if high is not None:
-        need |= (action > high).any(axis=1)
-    return np.asarray(need)
+        np.minimum(action, high, out=action)
+    return action
 
 
 def _wrap(like: ArrayLike, batch: _Batch, action: np.ndarray, multipliers: np.ndarray, infeasible: np.ndarray) -> Correction:
@@ -313,31 +355,23 @@ def _wrap(like: ArrayLike, batch: _Batch, action: np.ndarray, multipliers: np.nd
     return Correction(action.astype(dtype), multipliers.astype(dtype), infeasible)
 
 
-def _check_result(action: np.ndarray, multipliers: np.ndarray) -> None:
-    """
-    Refuse to return NaN or inf, which only float64 overflow of extreme (finite) inputs can produce.
-
-    :param action: the corrected action
-    :param multipliers: the multipliers
-    """
-    if not (all_finite(action) and all_finite(multipliers)):
-        raise ValueError("inputs too large: the correction overflows float64")
-
-
 # ---------------------------------------------------------------------------------------------------------
 # The closed form of the paper
 # ---------------------------------------------------------------------------------------------------------
 
 
-def _dalal_flat(batch: _Batch, eps: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def dalal_flat(
+    mu: np.ndarray, g: np.ndarray, values: np.ndarray, eps: float = EPS
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """
-    Eq. (8)-(9) of Dalal et al. 2018 on a flat batch.
+    Eq. (8)-(9) of Dalal et al. 2018 on a checked flat batch.
 
-    :param batch: the inputs
+    :param mu: the actions (B, d), float64, finite
+    :param g: the gradients (B, K, d)
+    :param values: ``c + g mu`` (B, K)
     :param eps: constraints with ``g_iᵀg_i <= eps`` are not corrected
     :return: the corrected action (B, d), the multipliers (B, K), the infeasibility flags (B,)
     """
-    mu, g, values = batch.mu, batch.g, batch.values
     sq_norm = np.square(g).sum(axis=2)
     degenerate = sq_norm <= eps
     lam = np.where(degenerate, 0.0, np.maximum(0.0, values / np.where(degenerate, 1.0, sq_norm)))
@@ -351,13 +385,17 @@ def _dalal_flat(batch: _Batch, eps: float) -> tuple[np.ndarray, np.ndarray, np.n
     return mu - multipliers[rows, i_star, None] * g[rows, i_star], multipliers, infeasible
 
 
-def dalal_correction(action: ArrayLike, c: ArrayLike, g: ArrayLike, eps: float = 1e-8) -> Correction:
+def dalal_correction(action: ArrayLike, c: ArrayLike, g: ArrayLike, eps: float = EPS) -> Correction:
     """
     The safety layer's closed-form correction, Eq. (8)-(9) of Dalal et al. 2018.
 
     ``λ_i = max(0, (g_iᵀmu + c_i) / (g_iᵀg_i))``, ``i* = argmax_i λ_i``, ``a* = mu - λ_{i*} g_{i*}``.
     This is the exact solution of the QP when at most one constraint is active at its optimum; otherwise the
     result may still violate the other constraints. It ignores the action box. Not differentiable.
+
+    >>> import numpy as np
+    >>> dalal_correction(np.array([1.0, 1.0]), np.array([-0.5]), np.array([[1.0, 0.0]])).action  # a_0 <= 0.5
+    array([0.5, 1. ])
 
     :param action: the policy's action mu, shape (..., d), numpy array or torch tensor
     :param c: the constraint values c_i(s), shape (..., K), ``<= 0`` is safe
@@ -370,10 +408,8 @@ def dalal_correction(action: ArrayLike, c: ArrayLike, g: ArrayLike, eps: float =
     if not eps >= 0:
         raise ValueError(f"eps must be >= 0, got {eps}")
     batch = _flatten(action, c, g, None, None)
-    _validate(batch.mu, batch.c, batch.g, batch.values, None, None)
-    out, multipliers, infeasible = _dalal_flat(batch, eps)
-    _check_result(out, multipliers)
-    return _wrap(action, batch, out, multipliers, infeasible)
+    out, multipliers, infeasible = dalal_flat(batch.mu, batch.g, batch.values, eps)
+    return _wrap(action, batch, final_check(out, None, None, multipliers), multipliers, infeasible)
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -381,11 +417,28 @@ def dalal_correction(action: ArrayLike, c: ArrayLike, g: ArrayLike, eps: float =
 # ---------------------------------------------------------------------------------------------------------
 
 
+class _Workspace:
+    """
+    One problem size's daqp model (``min ½‖a‖² + fᵀa`` with d variables and K rows) and the bound arrays handed to
+    it, reused by every solve of that size on this thread (daqp copies what it reads), so a solve allocates little.
+    """
+
+    __slots__ = ("d", "lower", "model", "sense", "upper")
+
+    def __init__(self, d: int, k: int) -> None:
+        self.d = d
+        self.upper, self.lower = np.full(d + k, np.inf), np.full(d + k, -np.inf)
+        self.sense = _inequalities(d + k)
+        self.model = daqp.Model()
+        self.model.setup(np.eye(d), np.zeros(d), np.zeros((k, d)), self.upper, self.lower)
+        self.model.settings = {"iter_limit": _ITER_LIMIT}
+
+
 class _Workspaces(threading.local):
-    """daqp workspaces (``daqp.Model``) by problem size (d, K), one set per thread, so a solve allocates nothing."""
+    """The daqp workspaces by problem size (d, K), one set per thread."""
 
     def __init__(self) -> None:
-        self.models: dict[tuple[int, int], daqp.Model] = {}
+        self.by_size: dict[tuple[int, int], _Workspace] = {}
 
 
 _WORKSPACES = _Workspaces()
@@ -393,22 +446,19 @@ _WORKSPACES = _Workspaces()
 _MAX_WORKSPACES = 16
 
 
-def _workspace(d: int, k: int) -> daqp.Model:
+def _workspace(d: int, k: int) -> _Workspace:
     """
     :param d: the number of variables
     :param k: the number of linear rows
-    :return: this thread's daqp workspace for QPs ``min ½‖a‖² + fᵀa`` of this size
+    :return: this thread's daqp workspace for QPs of this size
     """
-    models = _WORKSPACES.models
-    model = models.get((d, k))
-    if model is None:
-        if len(models) >= _MAX_WORKSPACES:
-            del models[next(iter(models))]
-        model = daqp.Model()
-        model.setup(np.eye(d), np.zeros(d), np.zeros((k, d)), np.full(d + k, np.inf), np.full(d + k, -np.inf))
-        model.settings = {"iter_limit": _ITER_LIMIT}
-        models[d, k] = model
-    return model
+    by_size = _WORKSPACES.by_size
+    workspace = by_size.get((d, k))
+    if workspace is None:
+        if len(by_size) >= _MAX_WORKSPACES:
+            del by_size[next(iter(by_size))]
+        workspace = by_size[d, k] = _Workspace(d, k)
+    return workspace
 
 
 @lru_cache(maxsize=64)
@@ -439,14 +489,15 @@ def _nearest(
     :return: the minimiser and the duals of the rows (K,), or None when daqp reports no optimum (infeasible,
         or its iteration cap)
     """
-    (k, d), model = g.shape, _workspace(*g.shape[::-1])
+    workspace = _workspace(*g.shape[::-1])
+    d, model, upper, lower = workspace.d, workspace.model, workspace.upper, workspace.lower
     model.settings = {"primal_tol": tol}
     if not g.flags.writeable:  # daqp takes writable buffers only (it does not write to them)
         g = g.copy()
-    upper, lower = np.concatenate((high, b)), np.concatenate((low, _no_lower(k)))
+    upper[:d], upper[d:], lower[:d] = high, b, low
     # sense: every row a plain inequality. Without it, daqp 0.11 keeps the previous solve's active-set flags,
     # and 83 of 30 000 random problems in a row (d <= 3, K <= 6) came back wrong (docs/safety_layer.md).
-    if model.update(f=-mu, A=g, bupper=upper, blower=lower, sense=_inequalities(d + k)) < 0:
+    if model.update(f=-mu, A=g, bupper=upper, blower=lower, sense=workspace.sense) < 0:
         return None
     x, _, flag, info = model.solve()
     return (x, info["lam"][d:]) if flag == _OPTIMAL else None
@@ -476,13 +527,16 @@ class _Rows(NamedTuple):
         return _nearest(self.mu, self.n, self.b + relax, self.low, self.high, self.tol)
 
 
-def _unit_rows(mu: np.ndarray, c: np.ndarray, g: np.ndarray, values: np.ndarray, box: _Box, eps: float, tol: float) -> _Rows:
+def _unit_rows(
+    mu: np.ndarray, c: np.ndarray, g: np.ndarray, values: np.ndarray, low: np.ndarray, high: np.ndarray, eps: float, tol: float
+) -> _Rows:
     """
     :param mu: the sample's action (d,)
     :param c: its constraint values (K,)
     :param g: its gradients (K, d)
     :param values: ``c + g mu`` (K,)
-    :param box: its bounds, -inf / +inf where unbounded
+    :param low: its lower bound, -inf where unbounded
+    :param high: its upper bound, +inf where unbounded
     :param eps: the degeneracy threshold on ``g_iᵀg_i``
     :param tol: the relative feasibility tolerance
     :return: the sample's unit rows and its absolute tolerance ``tol · s`` (see :func:`qp_correction`)
@@ -493,7 +547,7 @@ def _unit_rows(mu: np.ndarray, c: np.ndarray, g: np.ndarray, values: np.ndarray,
     np.divide(1.0, np.sqrt(sq_norm), out=inv_norm, where=usable)
     b = np.where(usable, -c * inv_norm, np.inf)
     scale = 1.0 + max(np.abs(b[usable]).max(initial=0.0), np.abs(mu).max())
-    return _Rows(mu, g * inv_norm[:, None], b, box.low, box.high, inv_norm, tol * scale, bool((values[~usable] > 0).any()))
+    return _Rows(mu, g * inv_norm[:, None], b, low, high, inv_norm, tol * scale, bool((values[~usable] > 0).any()))
 
 
 def _least_violation(rows: _Rows) -> tuple[float, np.ndarray]:
@@ -510,7 +564,7 @@ def _least_violation(rows: _Rows) -> tuple[float, np.ndarray]:
     upper = np.concatenate([rows.high, [np.inf], rows.b])
     lower = np.concatenate([rows.low, [-np.inf], _no_lower(k)])
     result = _daqp(np.zeros((d + 1, d + 1)), f, n, upper, lower, rows.tol)
-    point = _clip(rows.mu if result is None else result[0][:d], rows.low, rows.high)
+    point = np.clip(rows.mu if result is None else result[0][:d], rows.low, rows.high)
     return float((rows.n @ point - rows.b).max()), point
 
 
@@ -546,7 +600,7 @@ def _soft_point(rows: _Rows, weight: float) -> tuple[np.ndarray, np.ndarray]:
     lower = np.concatenate([rows.low, no_slack, _no_lower(k)])
     result = _daqp(hessian, f, n, upper, lower, rows.tol)
     if result is None:  # not expected: the problem is feasible by construction
-        return _clip(rows.mu, rows.low, rows.high), no_slack
+        return np.clip(rows.mu, rows.low, rows.high), no_slack
     return result[0][:d], result[1][d + k :]
 
 
@@ -577,7 +631,8 @@ def _correct_sample(
     c: np.ndarray,
     g: np.ndarray,
     values: np.ndarray,
-    box: _Box,
+    low: np.ndarray,
+    high: np.ndarray,
     eps: float,
     tol: float,
     soft_weight: float | None,
@@ -591,7 +646,8 @@ def _correct_sample(
     :param c: the constraint values (K,)
     :param g: the gradients (K, d)
     :param values: ``c + g mu`` (K,)
-    :param box: the bounds (d,), -inf / +inf where unbounded
+    :param low: the lower bound (d,), -inf where unbounded
+    :param high: the upper bound (d,), +inf where unbounded
     :param eps: the degeneracy threshold on ``g_iᵀg_i``
     :param tol: the relative feasibility tolerance
     :param soft_weight: the weight of the L1 penalty of the infeasible case, or None
@@ -601,77 +657,53 @@ def _correct_sample(
     if min(sq_norm) > eps:
         # tol · s with a lower bound of s (see qp_correction): max_i |c_i| / ‖g_i‖ >= ‖c‖_∞ / max_i ‖g_i‖
         scale = 1.0 + max(max(map(abs, mu.tolist())), max(map(abs, c.tolist())) / math.sqrt(max(sq_norm)))
-        solved = _nearest(mu, g, -c, box.low, box.high, tol * scale)
+        solved = _nearest(mu, g, -c, low, high, tol * scale)
         if solved is not None:
             return solved[0], np.maximum(solved[1], 0.0), False
-        rows = _unit_rows(mu, c, g, values, box, eps, tol)
+        rows = _unit_rows(mu, c, g, values, low, high, eps, tol)
         x, duals, infeasible = _relaxed_point(rows, soft_weight)
     else:
-        rows = _unit_rows(mu, c, g, values, box, eps, tol)
+        rows = _unit_rows(mu, c, g, values, low, high, eps, tol)
         solved = rows.nearest()
         x, duals, infeasible = (*solved, False) if solved is not None else _relaxed_point(rows, soft_weight)
     return x, np.maximum(duals, 0.0) * rows.inv_norm, infeasible or rows.lost
 
 
-def _qp_flat(batch: _Batch, eps: float, tol: float, soft_weight: float | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def solve_each(
+    mu: np.ndarray,
+    c: np.ndarray,
+    g: np.ndarray,
+    values: np.ndarray,
+    low: np.ndarray,
+    high: np.ndarray,
+    index: list[int],
+    eps: float = EPS,
+    tol: float = TOL,
+    soft_weight: float | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """
-    The exact QP correction on a flat batch: daqp for each sample that needs a correction (a violated row or
-    mu outside the box), mu itself for the others.
+    The exact QP of :func:`qp_correction` for the samples ``index`` of a checked batch, one after the other on
+    daqp: the one loop over the samples that need a solver.
 
-    :param batch: the inputs
-    :param eps: linear rows with ``g_iᵀg_i <= eps`` are not corrected
+    :param mu: the actions (B, d), float64, finite
+    :param c: the constraint values (B, K), K >= 1
+    :param g: the gradients (B, K, d)
+    :param values: ``c + g mu`` (B, K), finite
+    :param low: the lower bound (d,) or (B, d), -inf where unbounded
+    :param high: the upper bound (d,) or (B, d), +inf where unbounded
+    :param index: the samples to solve
+    :param eps: the degeneracy threshold on ``g_iᵀg_i``
     :param tol: the relative feasibility tolerance
     :param soft_weight: the L1 weight of the infeasible case, or None for the least largest violation
-    :return: the corrected action (B, d), the multipliers (B, K), the infeasibility flags (B,)
+    :return: their actions (n, d), not yet clipped (see :func:`final_check`), multipliers (n, K) and infeasibility
+        flags (n,)
     """
-    mu, values, low, high = batch.mu, batch.values, batch.low, batch.high
-    (size, d), k = mu.shape, values.shape[1]
-    action, multipliers, infeasible = mu.copy(), np.zeros((size, k)), np.zeros(size, dtype=bool)
-    if k == 0:
-        return _clip(action, low, high), multipliers, infeasible
-    low = np.full(d, -np.inf) if low is None else low
-    high = np.full(d, np.inf) if high is None else high
-    todo = np.flatnonzero(needs_correction(values, mu, low, high)).tolist()
-    shared = _Box(low, high) if low.ndim == high.ndim == 1 else None
-    for i in todo:
-        box = shared or _Box(low if low.ndim == 1 else low[i], high if high.ndim == 1 else high[i])
-        action[i], multipliers[i], infeasible[i] = _correct_sample(
-            mu[i], batch.c[i], batch.g[i], values[i], box, eps, tol, soft_weight
-        )
-    return _clip(action, low, high), multipliers, infeasible
-
-
-def _clip(x: np.ndarray, low: np.ndarray | None, high: np.ndarray | None) -> np.ndarray:
-    """
-    :param x: the points
-    :param low: the lower bound or None
-    :param high: the upper bound or None
-    :return: x clipped to the box
-    """
-    x = x if low is None else np.maximum(x, low)
-    return x if high is None else np.minimum(x, high)
-
-
-def _is_single(action: object, c: object, g: object, low: object, high: object) -> bool:
-    """
-    :return: whether the inputs are one sample of float64 numpy arrays, ``action`` (d,), ``c`` (K,), ``g`` (K, d)
-        with d, K >= 1 and each bound None or (d,): the layer's call, which :func:`_qp_single` serves without
-        flattening
-    """
-    if not (type(action) is np.ndarray and type(c) is np.ndarray and type(g) is np.ndarray):
-        return False
-    if not (action.dtype is c.dtype is g.dtype is _FLOAT64 and g.shape == (*c.shape, *action.shape) and g.size):
-        return False
-    for bound in (low, high):
-        if bound is not None and not (type(bound) is np.ndarray and bound.dtype is _FLOAT64 and bound.shape == action.shape):
-            return False
-    return True
-
-
-@lru_cache(maxsize=64)
-def _unbounded(d: int, sign: float) -> np.ndarray:
-    """:return: the bound of d unbounded variables, ``sign · inf`` (cached; daqp does not write to it)"""
-    return np.full(d, sign * np.inf)
+    (_, d), k, n = mu.shape, c.shape[1], len(index)
+    action, multipliers, infeasible = np.empty((n, d)), np.empty((n, k)), np.empty(n, dtype=bool)
+    for j, i in enumerate(index):
+        lo, hi = (low if low.ndim == 1 else low[i]), (high if high.ndim == 1 else high[i])
+        action[j], multipliers[j], infeasible[j] = _correct_sample(mu[i], c[i], g[i], values[i], lo, hi, eps, tol, soft_weight)
+    return action, multipliers, infeasible
 
 
 def _qp_single(
@@ -686,15 +718,13 @@ def _qp_single(
 ) -> Correction:
     """:func:`qp_correction` of one sample checked by :func:`_is_single` (the same steps, without the batch)."""
     values = c + g @ mu
-    if is_feasible(values, mu, low, high):
+    _check_values(mu, c, g, values)
+    _check_bounds(low, high)
+    low_, high_ = _box(low, high, len(mu))
+    if not needs_correction(values[None], mu[None], low_, high_):
         return Correction(mu.copy(), np.zeros(len(c)), np.array(False))
-    _validate(mu, c, g, values, low, high)
-    d = len(mu)
-    box = _Box(_unbounded(d, -1.0) if low is None else low, _unbounded(d, 1.0) if high is None else high)
-    action, multipliers, infeasible = _correct_sample(mu, c, g, values, box, eps, tol, soft_weight)
-    action = _clip(action, low, high)
-    _check_result(action, multipliers)
-    return Correction(action, multipliers, np.array(infeasible))
+    action, multipliers, infeasible = _correct_sample(mu, c, g, values, low_, high_, eps, tol, soft_weight)
+    return Correction(final_check(action, low, high, multipliers), multipliers, np.array(infeasible))
 
 
 def qp_correction(
@@ -703,8 +733,8 @@ def qp_correction(
     g: ArrayLike,
     low: ArrayLike | None = None,
     high: ArrayLike | None = None,
-    eps: float = 1e-8,
-    tol: float = 1e-9,
+    eps: float = EPS,
+    tol: float = TOL,
     soft_weight: float | None = None,
 ) -> Correction:
     """
@@ -729,6 +759,11 @@ def qp_correction(
     ``g_iᵀg_i <= eps`` is violated (``c_i + g_iᵀmu > 0``); the other constraints are then still solved for.
     Not differentiable.
 
+    >>> import numpy as np
+    >>> mu, g = np.array([1.0, 1.0]), np.eye(2)  # a_0 <= 0.5 and a_1 <= 0.25, both crossed
+    >>> qp_correction(mu, np.array([-0.5, -0.25]), g, low=-np.ones(2), high=np.ones(2)).action
+    array([0.5 , 0.25])
+
     :param action: the policy's action mu, shape (..., d), numpy array or torch tensor
     :param c: the constraint values c_i(s), shape (..., K), ``<= 0`` is safe
     :param g: the constraint gradients g_i(s), shape (..., K, d)
@@ -740,16 +775,24 @@ def qp_correction(
         infeasible case
     :return: the correction; ``action = mu - Σ_i λ_i g_i`` up to the box terms, λ >= 0, λ_i = 0 if inactive
     """
-    if not (eps >= 0 and tol >= 0):
-        raise ValueError(f"expected eps >= 0 and tol >= 0, got eps={eps}, tol={tol}")
-    if soft_weight is not None and not soft_weight > 0:
-        raise ValueError(f"soft_weight must be None or > 0, got {soft_weight}")
+    _check_settings(eps, tol, soft_weight)
     if _is_single(action, c, g, low, high):
         return _qp_single(action, c, g, low, high, eps, tol, soft_weight)  # type: ignore[arg-type]  # checked
     batch = _flatten(action, c, g, low, high)
-    if is_feasible(batch.values, batch.mu, batch.low, batch.high):
-        return _wrap(action, batch, batch.mu.copy(), np.zeros(batch.values.shape), np.zeros(len(batch.mu), dtype=bool))
-    _validate(batch.mu, batch.c, batch.g, batch.values, batch.low, batch.high)
-    out, multipliers, infeasible = _qp_flat(batch, eps, tol, soft_weight)
-    _check_result(out, multipliers)
+    (size, d), k = batch.mu.shape, batch.c.shape[1]
+    low_, high_ = _box(batch.low, batch.high, d)
+    out, multipliers, infeasible = batch.mu.copy(), np.zeros((size, k)), np.zeros(size, dtype=bool)
+    if k == 0:
+        return _wrap(action, batch, final_check(out, batch.low, batch.high), multipliers, infeasible)
+    todo = needs_correction(batch.values, batch.mu, low_, high_)
+    if todo:
+        solved, multipliers[todo], infeasible[todo] = solve_each(
+            batch.mu, batch.c, batch.g, batch.values, low_, high_, todo, eps, tol, soft_weight
+        )
+        out[todo] = final_check(solved, _rows_of(batch.low, todo), _rows_of(batch.high, todo), multipliers[todo])
     return _wrap(action, batch, out, multipliers, infeasible)
+
+
+def _rows_of(bound: np.ndarray | None, index: list[int]) -> np.ndarray | None:
+    """:return: the bound of the samples ``index``: itself when the batch shares it (d,), else its rows"""
+    return bound if bound is None or bound.ndim == 1 else bound[index]

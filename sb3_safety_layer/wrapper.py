@@ -20,6 +20,7 @@ from gymnasium import spaces
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvStepReturn
 
+from sb3_safety_layer.active_set import ActiveSet, solve_batch
 from sb3_safety_layer.calibration import check_margin
 from sb3_safety_layer.data import constraint_values
 from sb3_safety_layer.info_keys import (
@@ -35,7 +36,7 @@ from sb3_safety_layer.info_keys import (
 )
 from sb3_safety_layer.model import SafetySignalModel
 from sb3_safety_layer.pretraining import resolve_safety_model
-from sb3_safety_layer.projection import all_finite, dalal_correction, is_feasible, needs_correction, qp_correction
+from sb3_safety_layer.projection import all_finite
 
 MODES = ("qp", "dalal")
 
@@ -50,6 +51,20 @@ class SafetyLayer:
     """
     The action correction shared by both wrappers: ``a* = argmin ½‖a − μ(s)‖²`` subject to the linearised
     constraints ``c_i(s) + h_i(s) + g_i(s)ᵀ a <= -margin`` (Eq. (4)-(6) of Dalal et al. 2018), and the action box.
+
+    A batch of envs is one array operation: one model pass, one feasibility test, the closed form of one active row
+    for all the samples that need a correction, daqp for those it cannot answer
+    (:func:`~sb3_safety_layer.active_set.solve_batch`).
+
+    >>> import numpy as np
+    >>> from gymnasium import spaces
+    >>> from sb3_safety_layer import SafetySignalModel
+    >>> from sb3_safety_layer.info_keys import LAYER_KEYS
+    >>> box = spaces.Box(-1.0, 1.0, (2,), np.float32)
+    >>> layer = SafetyLayer(SafetySignalModel(box, box, num_constraints=1), box)
+    >>> action, (info,) = layer.correct(np.zeros(2), np.array([-1.0]), np.array([0.5, 0.5]))
+    >>> sorted(info) == sorted(LAYER_KEYS) and bool(np.all(np.abs(action) <= 1.0))
+    True
 
     :param safety_model: the pre-trained safety-signal model
     :param action_space: the inner env's action space
@@ -95,9 +110,11 @@ class SafetyLayer:
 
     def check_action(self, action: Any, batch_shape: tuple[int, ...] = ()) -> np.ndarray:
         """
+        The one check of the proposed actions, where they enter the layer (a wrapper's ``step``).
+
         :param action: the proposed action(s)
-        :param batch_shape: leading dimensions expected before the action's own shape
-        :return: a float64 copy of the action, flattened per sample
+        :param batch_shape: leading dimensions expected before the action's own shape: () for one env's, (B,) for a VecEnv's
+        :return: a float64 copy of the action(s) as a batch (B, d), B = 1 without ``batch_shape``
         :raises ValueError: the action has the wrong shape or is not finite
         """
         proposed = np.array(action, dtype=np.float64)
@@ -106,77 +123,98 @@ class SafetyLayer:
             raise ValueError(f"expected an action of shape {expected}, got {proposed.shape}")
         if not all_finite(proposed):
             raise ValueError(f"the proposed action contains NaN or inf: {action}")
-        return proposed if proposed.ndim == len(batch_shape) + 1 else proposed.reshape(*batch_shape, -1)
-
-    def _solve(self, proposed: np.ndarray, offset: np.ndarray, g: np.ndarray) -> tuple[np.ndarray, int, bool]:
-        """
-        :param proposed: one proposed action (d,)
-        :param offset: ``c + h + margin`` of every output row (H * K,)
-        :param g: the model's gradients (H * K, d)
-        :return: the corrected action inside the box, the number of active constraints, whether it was infeasible
-        """
-        if self.mode == "qp":
-            correction = qp_correction(proposed, offset, g, self._low, self._high, soft_weight=self.soft_weight)
-            executed = np.asarray(correction.action)
-        else:
-            correction = dalal_correction(proposed, offset, g)
-            executed = np.clip(correction.action, self._low, self._high)
-        return executed, int(np.count_nonzero(correction.multipliers)), bool(correction.infeasible)
+        return proposed.reshape(math.prod(batch_shape), -1)
 
     def correct(
         self, obs: np.ndarray, constraints: np.ndarray, proposed: np.ndarray
     ) -> tuple[np.ndarray, list[dict[str, Any]]]:
         """
-        Correct one action or a batch of them; the solver runs only for the samples whose action needs it.
+        Correct one action or a batch of them (trusted: see :meth:`check_action`).
 
         :param obs: observation(s), shape (obs_dim,) or (B, obs_dim)
         :param constraints: current constraint values ``c(s)``, shape (K,) or (B, K)
         :param proposed: checked proposed action(s), shape (d,) or (B, d), float64
-        :return: the executed action(s) in the action space's shape and dtype, and the info entries of each
-            sample (one dict for one action); ``safety_solve_time`` is the correction's time, shared equally
-            by the samples of a batch
+        :return: the executed action(s) in the action space's shape and dtype, finite and inside its box, and the
+            info entries of each sample (one dict for one action); ``safety_solve_time`` is the correction's time,
+            shared equally by the samples of a batch
+        """
+        single = proposed.ndim == 1
+        if single:
+            obs, constraints, proposed = obs.reshape(1, -1), constraints.reshape(1, -1), proposed.reshape(1, -1)
+        executed, infos = self.correct_batch(obs, constraints, proposed)
+        action = self.to_space(executed)
+        return (action[0] if single else action), infos
+
+    def to_space(self, executed: np.ndarray) -> np.ndarray:
+        """
+        :param executed: executed actions (B, d), float64, inside the box
+        :return: the same in the action space's dtype and shape (B, *shape), a new array (float32 rounding keeps
+            them inside the box: its bounds are float32 numbers and rounding is monotonic)
+        """
+        action = executed.astype(self.action_space.dtype)
+        shape = (len(executed), *self.action_space.shape)
+        return action if action.shape == shape else action.reshape(shape)
+
+    def correct_batch(
+        self, obs: np.ndarray, constraints: np.ndarray, proposed: np.ndarray
+    ) -> tuple[np.ndarray, list[dict[str, Any]]]:
+        """
+        The layer's step for a batch of envs, as array operations over the batch (trusted inputs).
+
+        :param obs: observations (B, obs_dim)
+        :param constraints: constraint values (B, K)
+        :param proposed: checked proposed actions (B, d), float64
+        :return: the executed actions (B, d), float64, finite and inside the box, and each sample's info entries
+        """
+        offset, g = self.linearised(obs, constraints)
+        start = time.perf_counter()
+        solved = solve_batch(proposed, offset, g, self._low, self._high, self.mode, self.soft_weight, few_to_daqp=True)
+        share = (time.perf_counter() - start) / len(proposed)
+        return solved.action, self._infos(proposed, solved, share)
+
+    def linearised(self, obs: np.ndarray, constraints: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """
+        :param obs: observations (B, obs_dim)
+        :param constraints: constraint values (B, K)
+        :return: the rows ``offset + g a <= 0`` of each sample, one model pass for the batch: offsets
+            ``c + h + margin`` (B, H * K) and gradients ``g`` (B, H * K, d)
         """
         g, h = self.model.predict(obs)
-        margin = self.margin
-        offset = self.model.tile(constraints) + margin
+        offset = self.model.tile(constraints) + self.margin
         if self.model.drift:
             offset += h
-        start = time.perf_counter()
-        values = offset + (g @ proposed[..., None])[..., 0]
-        single = proposed.ndim == 1
-        if single:  # as a batch of one
-            todo = [] if is_feasible(values, proposed, self._low, self._high) else [0]
-            proposed, offset, g, values = proposed[None], offset[None], g[None], values[None]
-        else:
-            todo = np.flatnonzero(needs_correction(values, proposed, self._low, self._high)).tolist()
-        executed, stats = proposed, [(False, 0.0, 0, False)] * len(proposed)  # (intervened, norm, active, infeasible)
-        if todo:
-            executed = proposed.copy()
-            for i in todo:
-                executed[i], active, infeasible = self._solve(proposed[i], offset[i], g[i])
-                norm = math.dist(executed[i].tolist(), proposed[i].tolist())
-                stats[i] = (norm > 1e-9, norm, active, infeasible)
-            values = offset + (g @ executed[..., None])[..., 0]
-        share = (time.perf_counter() - start) / len(proposed)
-        k = self.model.num_constraints  # the next step's prediction: the first K outputs
-        predicted = values[:, :k] - margin[:k]
-        infos = [
+        return offset, g
+
+    def _infos(self, proposed: np.ndarray, solved: ActiveSet, share: float) -> list[dict[str, Any]]:
+        """
+        :param proposed: the proposed actions (B, d)
+        :param solved: their correction
+        :param share: each sample's share of the solve time
+        :return: each sample's info entries (views into the batch's arrays; scalars only computed where corrected)
+        """
+        size, k = len(proposed), self.model.num_constraints  # the next step's prediction: the first K outputs
+        predicted, executed = solved.values[:, :k] - self.margin[:k], solved.action
+        norm, active, infeasible = [0.0] * size, [0] * size, [False] * size
+        corrected = solved.corrected
+        if corrected:
+            counts, flags = solved.rows[corrected].sum(axis=1).tolist(), solved.infeasible[corrected].tolist()
+            for i, count, flag in zip(corrected, counts, flags, strict=True):
+                norm[i], active[i], infeasible[i] = math.dist(executed[i].tolist(), proposed[i].tolist()), count, flag
+        return [
             {
                 ACTION_PROPOSED: mu,
                 ACTION_EXECUTED: a,
-                SAFETY_INTERVENED: intervened,
-                SAFETY_CORRECTION_NORM: norm,
+                SAFETY_INTERVENED: distance > 1e-9,
+                SAFETY_CORRECTION_NORM: distance,
                 SAFETY_ACTIVE_CONSTRAINTS: count,
                 SAFETY_INFEASIBLE: flag,
                 SAFETY_PREDICTED_CONSTRAINT_VALUES: prediction,
                 SAFETY_SOLVE_TIME: share,
             }
-            for mu, a, prediction, (intervened, norm, count, flag) in zip(proposed, executed, predicted, stats, strict=True)
+            for mu, a, prediction, distance, count, flag in zip(
+                proposed, executed, predicted, norm, active, infeasible, strict=True
+            )
         ]
-        shape = (*proposed.shape[:-1], *self.action_space.shape)
-        action = executed.astype(self.action_space.dtype)
-        action = action if action.shape == shape else action.reshape(shape)
-        return (action[0] if single else action), infos
 
 
 class SafetyLayerWrapper(gym.ActionWrapper[Any, np.ndarray, np.ndarray], gym.utils.RecordConstructorArgs):
@@ -251,13 +289,15 @@ class SafetyLayerWrapper(gym.ActionWrapper[Any, np.ndarray, np.ndarray], gym.uti
         """
         if self._obs is None or self._constraints is None:
             raise RuntimeError("call reset() before step(): the safety layer needs the first constraint values")
-        proposed = self.safety_layer.check_action(action)
-        executed, (self._last_info,) = self.safety_layer.correct(self._obs, self._constraints, proposed)
-        return executed
+        layer = self.safety_layer
+        proposed = layer.check_action(action)
+        executed, (self._last_info,) = layer.correct_batch(self._obs, self._constraints, proposed)
+        return layer.to_space(executed)[0]
 
     def _remember(self, obs: Any, info: dict[str, Any], where: str) -> None:
-        self._obs = np.asarray(obs, dtype=np.float32)
-        self._constraints = check_constraint_count(constraint_values(info, where), self.safety_model, where)
+        """Keep the observation and the constraint values (checked here, where they enter) as a batch of one."""
+        self._obs = np.asarray(obs, dtype=np.float32).reshape(1, -1)
+        self._constraints = check_constraint_count(constraint_values(info, where), self.safety_model, where).reshape(1, -1)
 
 
 def check_constraint_count(values: np.ndarray, model: SafetySignalModel, where: str) -> np.ndarray:
@@ -314,9 +354,10 @@ class SafetyLayerVecEnvWrapper(VecEnvWrapper):
     def step_async(self, actions: np.ndarray) -> None:
         if self._obs is None:
             raise RuntimeError("call reset() before step(): the safety layer needs the first constraint values")
-        proposed = self.safety_layer.check_action(actions, (self.num_envs,))
-        executed, self._infos = self.safety_layer.correct(self._obs, self._constraints, proposed)
-        self.venv.step_async(executed)
+        layer = self.safety_layer
+        proposed = layer.check_action(actions, (self.num_envs,))
+        executed, self._infos = layer.correct_batch(self._obs, self._constraints, proposed)
+        self.venv.step_async(layer.to_space(executed))
 
     def step_wait(self) -> VecEnvStepReturn:
         obs, rewards, dones, infos = self.venv.step_wait()

@@ -19,7 +19,7 @@ from sb3_safety_layer import (
     SafetyLayerWrapper,
     SafetySignalModel,
     pretrain_safety_model,
-    wrapper,
+    projection,
 )
 from sb3_safety_layer.info_keys import LAYER_KEYS
 
@@ -219,8 +219,8 @@ def test_training_runs_with_every_algorithm(algo, ball_model):
 
 def test_vec_env_wrapper_solves_only_for_the_envs_that_need_it(monkeypatch: pytest.MonkeyPatch) -> None:
     calls = []
-    solve = wrapper.qp_correction
-    monkeypatch.setattr(wrapper, "qp_correction", lambda mu, *args, **kwargs: calls.append(mu) or solve(mu, *args, **kwargs))
+    solve = projection._correct_sample  # daqp's solve of one sample
+    monkeypatch.setattr(projection, "_correct_sample", lambda mu, *args: calls.append(mu) or solve(mu, *args))
     venv = DummyVecEnv([EchoEnv] * 4)
     model = constant_model(venv.observation_space, venv.action_space, np.array([[1.0, 0.0]]))
     layered = SafetyLayerVecEnvWrapper(venv, model)
