@@ -18,10 +18,13 @@ from sb3_safety_layer import (
     SafetyLayerVecEnvWrapper,
     SafetyLayerWrapper,
     SafetySignalModel,
+    active_set,
     pretrain_safety_model,
     projection,
+    wrapper,
 )
 from sb3_safety_layer.info_keys import LAYER_KEYS
+from sb3_safety_layer.projection import qp_correction
 
 
 class EchoEnv(gym.Env):
@@ -277,3 +280,54 @@ def test_horizon_layer_stops_the_ship_where_one_step_cannot():
     assert _violations_with_held_random_actions(gym.make("SpaceshipCorridor-v0"), 3_000, 10) > 20  # no layer
     assert _violations_with_held_random_actions(SafetyLayerWrapper(gym.make("SpaceshipCorridor-v0"), one_step), 3_000, 10) > 0
     assert _violations_with_held_random_actions(SafetyLayerWrapper(gym.make("SpaceshipCorridor-v0"), twenty), 3_000, 10) == 0
+
+
+def test_vec_env_batch_takes_the_closed_form_and_equals_daqp(monkeypatch: pytest.MonkeyPatch) -> None:
+    """16 envs, random actions: every correction crosses the one row (a_0 <= 1); a step with a few of them goes to daqp,
+    one with more to the closed form, without a daqp call."""
+    calls = []
+    solve = projection._correct_sample
+    monkeypatch.setattr(projection, "_correct_sample", lambda *args: calls.append(args) or solve(*args))
+    venv = DummyVecEnv([EchoEnv] * 16)
+    model = constant_model(venv.observation_space, venv.action_space, np.array([[1.0, 0.0]]))
+    layered = SafetyLayerVecEnvWrapper(venv, model)
+    layered.reset()
+    closed_form_steps = 0
+    for actions in np.random.default_rng(0).uniform(-2, 2, (20, 16, 2)).astype(np.float32):
+        before = len(calls)
+        _, _, _, infos = layered.step(actions)
+        corrected = int((actions[:, 0] > 1.0).sum())
+        assert len(calls) - before == (corrected if corrected < active_set._CLOSED_MIN else 0)
+        closed_form_steps += corrected >= active_set._CLOSED_MIN
+        for action, info in zip(actions, infos, strict=True):
+            reference = qp_correction(action.astype(np.float64), np.array([-1.0]), np.array([[1.0, 0.0]]), -2.0, 2.0)
+            np.testing.assert_allclose(info["action_executed"], reference.action, atol=1e-9)
+            assert info["safety_intervened"] == (action[0] > 1.0) and info["safety_active_constraints"] == (action[0] > 1.0)
+    assert closed_form_steps > 10
+
+
+@pytest.mark.parametrize("mode, soft_weight", [("qp", None), ("qp", 1.0), ("dalal", None)])
+def test_nothing_outside_the_box_or_nan_leaves_the_layer(mode: str, soft_weight: float | None) -> None:
+    """Random (untrained, large) models, margins and proposals, many of them outside the box or infeasible."""
+    box = spaces.Box(-1.0, 1.0, (3,), np.float32)
+    rng = np.random.default_rng(0)
+    for seed in range(20):
+        th.manual_seed(seed)
+        model = SafetySignalModel(spaces.Box(-1.0, 1.0, (4,), np.float32), box, 3, net_arch=(8,), drift=seed % 2 == 0)
+        with th.no_grad():
+            for parameter in model.parameters():
+                parameter.mul_(10.0)
+        model.invalidate_cache()
+        model.margin = rng.uniform(0.0, 1.0, 3)
+        layer = wrapper.SafetyLayer(model, box, mode=mode, soft_weight=soft_weight)
+        for size in (1, 8):
+            obs, c = rng.uniform(-1, 1, (size, 4)), rng.uniform(-2, 0.5, (size, 3))
+            executed, infos = layer.correct_batch(obs, c, layer.check_action(rng.uniform(-3, 3, (size, 3)), (size,)))
+            assert np.isfinite(executed).all() and (np.abs(executed) <= 1.0).all()
+            assert all(np.isfinite(info["safety_predicted_constraint_values"]).all() for info in infos)
+
+
+def test_a_non_finite_observation_raises(echo) -> None:
+    _, env = echo
+    with pytest.raises(ValueError, match="not finite"):
+        env.safety_layer.correct(np.array([np.nan, 0.0], np.float32), np.array([-1.0]), np.array([0.5, 0.0]))
