@@ -12,6 +12,7 @@ batched active-set search (:func:`_working_sets`) follows; the rest go to daqp o
 
 from __future__ import annotations
 
+from functools import lru_cache
 from typing import NamedTuple
 
 import numpy as np
@@ -49,6 +50,14 @@ class ActiveSet(NamedTuple):
     daqp_calls: int
     corrected: list[int]
     values: np.ndarray
+
+
+@lru_cache(maxsize=64)
+def _false(shape: tuple[int, ...]) -> np.ndarray:
+    """:return: a read-only array of False (cached: the flags of a batch that needed no correction)"""
+    flags = np.zeros(shape, dtype=bool)
+    flags.flags.writeable = False
+    return flags
 
 
 def with_box(offset: np.ndarray, g: np.ndarray, low: np.ndarray, high: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -329,15 +338,14 @@ def solve_batch(
     :param few_to_daqp: ``"qp"``: send a handful of samples to daqp directly (fewer than ``_CLOSED_MIN`` needing a
         correction, fewer than ``_SEARCH_MIN`` left for the search), cheaper than numpy calls on a tiny batch; the
         runtime layer's choice. The points are the same either way
-    :return: the actions (a new array), the active rows, the fixed components, the infeasibility flags, the daqp
-        calls, the corrected samples and the rows' values at the actions
+    :return: the actions (a new array), the active rows, the fixed components, the infeasibility flags (read-only
+        when no sample needed a correction), the daqp calls, the corrected samples and the rows' values at the actions
     :raises ValueError: the rows of a sample that needs a correction are not finite
     """
     values = offset + (g @ mu[:, :, None])[:, :, 0]
     todo = needs_correction(values, mu, low, high)
     if not todo:
-        no = np.zeros(values.shape, dtype=bool)
-        return ActiveSet(mu.copy(), no, np.zeros(mu.shape, dtype=bool), np.zeros(len(mu), dtype=bool), 0, [], values)
+        return ActiveSet(mu.copy(), _false(values.shape), _false(mu.shape), _false((len(mu),)), 0, [], values)
     every = len(todo) == len(mu)  # a single env's correcting step: no subset to take
     index = slice(None) if every else np.array(todo)
     sub = (mu, offset, g, values) if every else (mu[index], offset[index], g[index], values[index])

@@ -177,10 +177,8 @@ def _valid_small_box(low: np.ndarray | None, high: np.ndarray | None) -> bool:
     """
     if low is None or high is None or low.shape != high.shape or low.size > _SMALL:
         return False
-    return all(
-        lo <= hi and lo < math.inf and hi > -math.inf  # NaN fails lo <= hi
-        for lo, hi in zip(low.ravel().tolist(), high.ravel().tolist(), strict=True)
-    )
+    lows, highs = low.ravel().tolist(), high.ravel().tolist()
+    return all(map(le, lows, highs)) and max(lows) < math.inf and min(highs) > -math.inf  # NaN fails lo <= hi
 
 
 def all_finite(x: np.ndarray) -> bool:
@@ -285,7 +283,7 @@ def _box(low: np.ndarray | None, high: np.ndarray | None, d: int) -> tuple[np.nd
 def needs_correction(values: np.ndarray, action: np.ndarray, low: np.ndarray, high: np.ndarray) -> list[int]:
     """
     The feasibility test of a batch: the samples whose action some constraint value ``c_i + g_iᵀa`` above 0 (or
-    NaN, or infinite) or the box rejects. The others can be executed unchanged.
+    NaN, or -inf) or the box rejects. The others can be executed unchanged.
 
     :param values: the constraint values at the actions, shape (B, K)
     :param action: the actions, shape (B, d)
@@ -293,17 +291,29 @@ def needs_correction(values: np.ndarray, action: np.ndarray, low: np.ndarray, hi
     :param high: the upper bound, (d,) or (B, d), +inf where unbounded
     :return: the indices of the samples that need a correction, ascending
     """
-    if values.size <= _SMALL and action.size <= _SMALL and low.ndim == high.ndim == 1:
-        lows, highs, todo = low.tolist(), high.tolist(), []
-        for i, (vs, xs) in enumerate(zip(values.tolist(), action.tolist(), strict=True)):
-            # the sum catches NaN and -inf; map(le, ...) is the cheapest comparison of short lists
-            if not (
-                max(vs, default=0.0) <= 0.0 and math.isfinite(sum(vs)) and all(map(le, lows, xs)) and all(map(le, xs, highs))
-            ):
-                todo.append(i)
-        return todo
+    if low.ndim == high.ndim == 1 and len(values) == 1:  # one env's step
+        return [] if _feasible(values[0], action[0].tolist(), low.tolist(), high.tolist()) else [0]
+    if low.ndim == high.ndim == 1 and values.size <= _SMALL and action.size <= _SMALL:
+        lows, highs = low.tolist(), high.tolist()
+        return [i for i in range(len(values)) if not _feasible(values[i], action[i].tolist(), lows, highs)]
     safe = ((values <= 0.0) & (values > -np.inf)).all(axis=1) & (action >= low).all(axis=1) & (action <= high).all(axis=1)
     return np.flatnonzero(~safe).tolist()
+
+
+def _feasible(values: np.ndarray, action: list[float], low: list[float], high: list[float]) -> bool:
+    """
+    :param values: one sample's constraint values (K,)
+    :param action: its action, as Python floats (short lists compare cheaper than numpy's reductions)
+    :param low: the lower bound
+    :param high: the upper bound
+    :return: every value ``<= 0`` (NaN and -inf fail), the action inside the box
+    """
+    if values.size <= _SMALL:
+        vs = values.tolist()
+        top, finite = max(vs, default=0.0), math.isfinite(sum(vs))  # the sum catches NaN and -inf
+    else:
+        top, finite = float(values.max()), bool(values.min() > -np.inf)  # numpy's max propagates NaN
+    return top <= 0.0 and finite and all(map(le, low, action)) and all(map(le, action, high))
 
 
 def final_check(
@@ -322,11 +332,18 @@ def final_check(
     """
     if not (all_finite(action) and (multipliers is None or all_finite(multipliers))):
         raise ValueError("inputs too large: the correction overflows float64")
+    if action.ndim == 1 and action.size <= _SMALL and _inside(action.tolist(), low, high):
+        return action  # one sample, tested on Python floats (cheaper than clipping it)
     if low is not None:
         np.maximum(action, low, out=action)
     if high is not None:
         np.minimum(action, high, out=action)
     return action
+
+
+def _inside(action: list[float], low: np.ndarray | None, high: np.ndarray | None) -> bool:
+    """:return: whether one sample's action lies inside the box (d,)"""
+    return (low is None or all(map(le, low.tolist(), action))) and (high is None or all(map(le, action, high.tolist())))
 
 
 def _wrap(like: ArrayLike, batch: _Batch, action: np.ndarray, multipliers: np.ndarray, infeasible: np.ndarray) -> Correction:
@@ -721,7 +738,7 @@ def _qp_single(
     _check_values(mu, c, g, values)
     _check_bounds(low, high)
     low_, high_ = _box(low, high, len(mu))
-    if not needs_correction(values[None], mu[None], low_, high_):
+    if _feasible(values, mu.tolist(), low_.tolist(), high_.tolist()):
         return Correction(mu.copy(), np.zeros(len(c)), np.array(False))
     action, multipliers, infeasible = _correct_sample(mu, c, g, values, low_, high_, eps, tol, soft_weight)
     return Correction(final_check(action, low, high, multipliers), multipliers, np.array(infeasible))

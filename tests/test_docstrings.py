@@ -5,7 +5,12 @@ import importlib
 
 import pytest
 
-MODULES = ("sb3_safety_layer.active_set", "sb3_safety_layer.last_layer")
+MODULES = (
+    "sb3_safety_layer.active_set",
+    "sb3_safety_layer.last_layer",
+    "sb3_safety_layer.projection",
+    "sb3_safety_layer.wrapper",
+)
 
 
 @pytest.mark.parametrize("name", MODULES)
