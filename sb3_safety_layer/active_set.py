@@ -25,8 +25,9 @@ _MAX_CHANGES = 12
 _KKT_TOL = 1e-9
 # Rows with g_iᵀg_i at most this cannot act (qp_correction's default eps): samples that violate one go to daqp.
 _EPS = EPS
-# The closed form of one active row runs for at least this many samples, the search for at least this many of those
-# it leaves (below, their numpy calls cost more than daqp's solves; measured in docs/safety_layer.md, "Speed").
+# With few_to_daqp, the closed form of one active row runs for at least this many samples, the search for at least this
+# many of those it leaves (below, their numpy calls cost more than daqp's solves: docs/safety_layer.md, "The runtime
+# layer").
 _CLOSED_MIN, _SEARCH_MIN = 3, 8
 
 
@@ -155,13 +156,12 @@ def one_row(
     lam_rows = np.maximum(values, 0.0) * inv_norm * inv_norm
     picked = np.arange(len(mu)), lam_rows.argmax(axis=1)
     row, lam = g[picked], lam_rows[picked]
-    action = mu - lam[:, None] * row
-    tol = _tolerance(mu, offset, inv_norm)
-    settled = ((offset + (g @ action[:, :, None])[:, :, 0]) * inv_norm <= tol).all(axis=1)
-    held = (action < low) | (action > high)  # none: the action is inside the box, and its KKT conditions are the rows'
+    action, tol = mu - lam[:, None] * row, _tolerance(mu, offset, inv_norm)
+    held = (action < low) | (action > high)  # none held: inside the box, the KKT conditions are the rows'
+    box_ok: np.ndarray | bool = True
     if held.any():
         action, lam, held, box_ok = _held_at_bounds(mu, values[picked], row, action, held, low, high, tol)
-        settled = ((offset + (g @ action[:, :, None])[:, :, 0]) * inv_norm <= tol).all(axis=1) & box_ok
+    settled = ((offset + (g @ action[:, :, None])[:, :, 0]) * inv_norm <= tol).all(axis=1) & box_ok
     if not inv_norm.all():
         settled &= ~((inv_norm == 0) & (values > 0)).any(axis=1)  # a row that cannot act is crossed: the solver's answer
     rows = np.zeros(values.shape, dtype=bool)
@@ -346,25 +346,47 @@ def solve_batch(
     todo = needs_correction(values, mu, low, high)
     if not todo:
         return ActiveSet(mu.copy(), _false(values.shape), _false(mu.shape), _false((len(mu),)), 0, [], values)
-    every = len(todo) == len(mu)  # a single env's correcting step: no subset to take
-    index = slice(None) if every else np.array(todo)
-    sub = (mu, offset, g, values) if every else (mu[index], offset[index], g[index], values[index])
-    if not all_finite(sub[3]):
+    if len(todo) == len(mu):  # a single env's correcting step: no subset to take
+        action, rows, fixed, infeasible, calls = _solve_needed(
+            mu, offset, g, values, low, high, mode, soft_weight, few_to_daqp
+        )
+        return ActiveSet(action, rows, fixed, infeasible, calls, todo, offset + (g @ action[:, :, None])[:, :, 0])
+    index = np.array(todo)
+    sub = mu[index], offset[index], g[index], values[index]
+    part_action, *part, calls = _solve_needed(*sub, low, high, mode, soft_weight, few_to_daqp)
+    action, values = mu.copy(), values.copy()
+    rows, fixed, infeasible = np.zeros(values.shape, dtype=bool), np.zeros(mu.shape, dtype=bool), np.zeros(len(mu), dtype=bool)
+    action[index], rows[index], fixed[index], infeasible[index] = part_action, *part
+    values[index] = sub[1] + (sub[2] @ part_action[:, :, None])[:, :, 0]
+    return ActiveSet(action, rows, fixed, infeasible, calls, todo, values)
+
+
+def _solve_needed(
+    mu: np.ndarray,
+    offset: np.ndarray,
+    g: np.ndarray,
+    values: np.ndarray,
+    low: np.ndarray,
+    high: np.ndarray,
+    mode: str,
+    soft_weight: float | None,
+    few_to_daqp: bool,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, int]:
+    """
+    The correction of samples that all need one (see :func:`solve_batch`): the one finiteness check of their rows
+    first, the one final check of their actions last.
+
+    :return: their actions (finite, inside the box), active rows, held components, infeasibility flags and daqp calls
+    :raises ValueError: the rows are not finite
+    """
+    if not all_finite(values):
         raise ValueError(
             "the linearised constraints are not finite (NaN or inf in the offsets or gradients: check the observations, "
             "the constraint values and the safety-signal model)"
         )
     if mode == "dalal":
-        action_, multipliers, infeasible_ = dalal_flat(sub[0], sub[2], sub[3])
-        rows_, fixed_, calls = multipliers > 0, (action_ < low) | (action_ > high), 0
+        action, multipliers, infeasible = dalal_flat(mu, g, values)
+        rows, fixed, calls = multipliers > 0, (action < low) | (action > high), 0
     else:
-        action_, rows_, fixed_, infeasible_, calls = _correct(*sub, low, high, soft_weight, few_to_daqp)
-    action_ = final_check(action_, low, high)
-    if every:
-        values = offset + (g @ action_[:, :, None])[:, :, 0]
-        return ActiveSet(action_, rows_, fixed_, infeasible_, calls, todo, values)
-    rows, fixed = np.zeros(values.shape, dtype=bool), np.zeros(mu.shape, dtype=bool)
-    action, values, infeasible = mu.copy(), values.copy(), np.zeros(len(mu), dtype=bool)
-    action[index], rows[index], fixed[index], infeasible[index] = action_, rows_, fixed_, infeasible_
-    values[index] = sub[1] + (sub[2] @ action_[:, :, None])[:, :, 0]
-    return ActiveSet(action, rows, fixed, infeasible, calls, todo, values)
+        action, rows, fixed, infeasible, calls = _correct(mu, offset, g, values, low, high, soft_weight, few_to_daqp)
+    return final_check(action, low, high), rows, fixed, infeasible, calls
