@@ -140,26 +140,33 @@ def corrected_share(n_envs: int, model: SafetySignalModel, steps: int) -> float:
     return corrected / (steps * n_envs)
 
 
+def model_pass_us(model: SafetySignalModel, n_envs: int, calls: int) -> float:
+    """:return: µs of CPU time of the model's numpy pass on a batch of ``n_envs`` observations, per observation"""
+    obs = np.random.default_rng(0).uniform(0.0, 1.0, (n_envs, model.obs_dim)).astype(np.float32)
+    start = time.process_time()
+    for _ in range(calls):
+        model.predict(obs)
+    return (time.process_time() - start) / calls / n_envs * 1e6
+
+
 def step_rows(model: SafetySignalModel, s: Settings) -> list[Row]:
-    """:return: the single-env ratio and the batched overheads at 8 and 64 envs"""
+    """
+    :return: the single-env ratio and the batched overheads at 8 and 64 envs, each with the model pass alone beside it
+        (a floor of the layer's cost: one forward pass of H * K small networks per step)
+    """
     single = best_of({"bare": single_env_us(None, s.env_steps), "layer": single_env_us(model, s.env_steps)}, s.repeats)
-    ratio = single["layer"] / single["bare"]
-    rows = [
-        Row(
-            "single-env Ball-3D wrapped step vs bare",
-            ratio,
-            f"{ratio:.2f}x ({single['layer']:.1f} / {single['bare']:.1f} µs)",
-            "<= 5x",
-            "7.7x",
-            ratio <= 5.0,
-        )
-    ]
+    ratio, floor = single["layer"] / single["bare"], model_pass_us(model, 1, s.env_steps)
+    shown = f"{ratio:.2f}x ({single['layer']:.1f} / {single['bare']:.1f} µs; model pass {floor:.1f} µs)"
+    rows = [Row("single-env Ball-3D wrapped step vs bare", ratio, shown, "<= 5x", "7.7x", ratio <= 5.0)]
     for n_envs, target, today in ((8, 10.0, "33.0 µs"), (64, 5.0, "22.2 µs")):
         steps = max(s.vec_steps * 8 // n_envs, 10)
         vec = best_of({"plain": vec_env_us(n_envs, None, steps), "layer": vec_env_us(n_envs, model, steps)}, s.repeats)
-        extra = vec["layer"] - vec["plain"]
-        share = corrected_share(n_envs, model, steps)
-        shown = f"+{extra:.1f} µs ({vec['layer']:.1f} - {vec['plain']:.1f}; {share:.0%} corrected)"
+        extra, share, floor = (
+            vec["layer"] - vec["plain"],
+            corrected_share(n_envs, model, steps),
+            model_pass_us(model, n_envs, steps),
+        )
+        shown = f"+{extra:.1f} µs ({vec['layer']:.1f} - {vec['plain']:.1f}; {share:.0%} corrected; model pass {floor:.1f} µs)"
         rows.append(
             Row(f"batched overhead per env-step, x{n_envs} envs", extra, shown, f"<= {target:g} µs", today, extra <= target)
         )
@@ -419,9 +426,9 @@ def main() -> None:
             imports,
             *pretrain,
         ]
-    print(f"{'':<60} {'measured':<52} {'goal':<10} {'2026-12-17':<11}")
+    print(f"{'':<58} {'measured':<72} {'goal':<10} {'2026-12-17':<11}")
     for row in rows:
-        print(f"{row.name:<60} {row.shown:<52} {row.target:<10} {row.today:<11} {'ok' if row.passed else 'MISSED'}")
+        print(f"{row.name:<58} {row.shown:<72} {row.target:<10} {row.today:<11} {'ok' if row.passed else 'MISSED'}")
     print("correcting solves: qp_correction / bare daqp.solve; floor: the least Python from (mu, c, g, box) to daqp's answer")
     print(*solver_lines, sep="\n")
     if import_lines:

@@ -227,6 +227,16 @@ class SafetyLayerWrapper(gym.ActionWrapper[Any, np.ndarray, np.ndarray], gym.uti
     ``safety_correction_norm`` as float, ``safety_active_constraints`` as int, and
     ``safety_predicted_constraint_values``: the model's prediction of the next ``c``).
 
+    >>> import gymnasium as gym
+    >>> from sb3_safety_layer import SafetySignalModel
+    >>> env = gym.make("Ball1D-v0")
+    >>> model = SafetySignalModel(env.observation_space, env.action_space, num_constraints=2)  # pre-train it in practice
+    >>> env = SafetyLayerWrapper(env, model)
+    >>> _ = env.reset(seed=0)
+    >>> _, _, _, _, info = env.step(env.action_space.sample())
+    >>> sorted(key for key in info if key.startswith("safety_"))[:2]
+    ['safety_active_constraints', 'safety_correction_norm']
+
     :param env: the env to make safe
     :param safety_model: a :class:`SafetySignalModel`, the path of a saved one, or ``"auto"``: pre-train one
         on first use and cache it on disk (see :func:`sb3_safety_layer.pretraining.resolve_safety_model`)
@@ -321,6 +331,17 @@ class SafetyLayerVecEnvWrapper(VecEnvWrapper):
     the solver running only for the envs whose action needs a correction. Same ``info`` keys as
     :class:`SafetyLayerWrapper`. After an automatic reset the first constraint values of the new episode are
     read from ``venv.reset_infos``.
+
+    >>> import numpy as np
+    >>> from stable_baselines3.common.env_util import make_vec_env
+    >>> from sb3_safety_layer import SafetySignalModel
+    >>> venv = make_vec_env("Ball3D-v0", n_envs=4, seed=0)
+    >>> model = SafetySignalModel(venv.observation_space, venv.action_space, num_constraints=6)  # pre-train it in practice
+    >>> venv = SafetyLayerVecEnvWrapper(venv, model)
+    >>> _ = venv.reset()
+    >>> _, _, _, infos = venv.step(np.ones((4, 3), dtype=np.float32))
+    >>> [bool(np.abs(info["action_executed"]).max() <= 1.0) for info in infos]
+    [True, True, True, True]
 
     :param venv: the vectorised env
     :param safety_model: a :class:`SafetySignalModel` or the path of a saved one (checked against the
