@@ -306,8 +306,20 @@ class SafetyLayerWrapper(gym.ActionWrapper[Any, np.ndarray, np.ndarray], gym.uti
 
     def _remember(self, obs: Any, info: dict[str, Any], where: str) -> None:
         """Keep the observation and the constraint values (checked here, where they enter) as a batch of one."""
-        self._obs = np.asarray(obs, dtype=np.float32).reshape(1, -1)
+        self._obs = checked_observations(obs, where).reshape(1, -1)
         self._constraints = check_constraint_count(constraint_values(info, where), self.safety_model, where).reshape(1, -1)
+
+
+def checked_observations(obs: Any, where: str) -> np.ndarray:
+    """
+    :param obs: the observation(s) an env returned
+    :param where: what returned them, for the error message
+    :return: them as float32, if finite (the layer's model reads them)
+    """
+    observations = np.asarray(obs, dtype=np.float32)
+    if not all_finite(observations):
+        raise ValueError(f"the observation that came with the {where} is not finite: {obs}")
+    return observations
 
 
 def check_constraint_count(values: np.ndarray, model: SafetySignalModel, where: str) -> np.ndarray:
@@ -368,7 +380,7 @@ class SafetyLayerVecEnvWrapper(VecEnvWrapper):
 
     def reset(self) -> Any:
         obs = self.venv.reset()
-        self._obs = np.asarray(obs, dtype=np.float32)
+        self._obs = checked_observations(obs, "reset info")
         self._remember(self.venv.reset_infos, "reset info")
         return obs
 
@@ -382,7 +394,7 @@ class SafetyLayerVecEnvWrapper(VecEnvWrapper):
 
     def step_wait(self) -> VecEnvStepReturn:
         obs, rewards, dones, infos = self.venv.step_wait()
-        self._obs = np.asarray(obs, dtype=np.float32)
+        self._obs = checked_observations(obs, "step info")
         for info, extra in zip(infos, self._infos, strict=True):
             info.update(extra)
         reset_infos = self.venv.reset_infos

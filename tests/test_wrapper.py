@@ -329,5 +329,11 @@ def test_nothing_outside_the_box_or_nan_leaves_the_layer(mode: str, soft_weight:
 
 def test_a_non_finite_observation_raises(echo) -> None:
     _, env = echo
-    with pytest.raises(ValueError, match="not finite"):
+    with pytest.raises(ValueError, match="not finite"):  # where it enters the solver: the rows, from the model's pass
         env.safety_layer.correct(np.array([np.nan, 0.0], np.float32), np.array([-1.0]), np.array([0.5, 0.0]))
+    nan_obs = gym.wrappers.TransformObservation(EchoEnv(), lambda obs: obs * np.nan, EchoEnv.observation_space)
+    with pytest.raises(ValueError, match="observation that came with the reset info is not finite"):  # where it enters
+        SafetyLayerWrapper(nan_obs, env.safety_model).reset()
+    venv = DummyVecEnv([lambda: nan_obs])
+    with pytest.raises(ValueError, match="observation that came with the reset info is not finite"):
+        SafetyLayerVecEnvWrapper(venv, env.safety_model).reset()
