@@ -41,6 +41,7 @@ from threadpoolctl import threadpool_limits
 
 from sb3_safety_layer import SafetyLayerVecEnvWrapper, SafetyLayerWrapper, SafetySignalModel, pretrain_safety_model
 from sb3_safety_layer.envs import ENV_IDS
+from sb3_safety_layer.info_keys import SAFETY_INTERVENED
 from sb3_safety_layer.policies import paper_ddpg_kwargs
 from sb3_safety_layer.pretraining import pretrain_settings
 from sb3_safety_layer.projection import qp_correction
@@ -136,7 +137,7 @@ def corrected_share(n_envs: int, model: SafetySignalModel, steps: int) -> float:
     venv.reset()
     corrected = 0
     for action in np.random.default_rng(0).uniform(-1, 1, (steps, n_envs, 3)).astype(np.float32):
-        corrected += sum(info["safety_intervened"] for info in venv.step(action)[3])
+        corrected += sum(info[SAFETY_INTERVENED] for info in venv.step(action)[3])
     return corrected / (steps * n_envs)
 
 
