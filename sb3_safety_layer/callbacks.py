@@ -58,7 +58,8 @@ class SafetyStats:
     ``constraint_violation``, or, without that key, a positive cost), ``band_steps`` (steps ending with some
     ``c_i > 0``, inside the safety band) and ``max_constraint_value``. Counted only on steps of the safety layer
     (``layer_steps``): ``interventions``, ``correction_norm`` (sum), ``multi_active_steps`` (>= 2 active
-    constraints), ``infeasible``, ``infeasible_cost`` (the cost of the infeasible steps: what the layer could not
+    constraints), ``corrected`` (steps whose action the layer had to correct: changed or infeasible),
+    ``infeasible``, ``infeasible_cost`` (the cost of the infeasible steps: what the layer could not
     prevent with one action, as opposed to what its model did not foresee), and ``prediction_error``: the sum of
     ``|c_i(s') - predicted_i|`` over the
     ``predictions`` compared values, where ``predicted`` is ``safety_predicted_constraint_values`` of the same info
@@ -74,6 +75,7 @@ class SafetyStats:
     interventions: int = 0
     correction_norm: float = 0.0
     multi_active_steps: int = 0
+    corrected: int = 0
     infeasible: int = 0
     infeasible_cost: float = 0.0
     prediction_error: float = 0.0
@@ -109,12 +111,15 @@ class SafetyStats:
         :param values: the step's constraint values
         """
         self.layer_steps += 1
-        if info[SAFETY_INTERVENED]:
+        intervened, infeasible = info[SAFETY_INTERVENED], info.get(SAFETY_INFEASIBLE)
+        if intervened:
             self.interventions += 1
             self.correction_norm += info[SAFETY_CORRECTION_NORM]
+        if intervened or infeasible:
+            self.corrected += 1
         if info.get(SAFETY_ACTIVE_CONSTRAINTS, 0) >= 2:
             self.multi_active_steps += 1
-        if info.get(SAFETY_INFEASIBLE):
+        if infeasible:
             self.infeasible += 1
             self.infeasible_cost += info.get(COST, 0.0)
         predicted = info.get(SAFETY_PREDICTED_CONSTRAINT_VALUES)
@@ -143,6 +148,7 @@ class SafetyStats:
         self.interventions += other.interventions
         self.correction_norm += other.correction_norm
         self.multi_active_steps += other.multi_active_steps
+        self.corrected += other.corrected
         self.infeasible += other.infeasible
         self.infeasible_cost += other.infeasible_cost
         self.prediction_error += other.prediction_error
@@ -189,6 +195,8 @@ def window_metrics(episodes: Iterable[SafetyStats]) -> dict[str, float]:
         metrics["safety/intervention_rate"] = total.interventions / total.layer_steps
         metrics["safety/correction_norm_mean"] = total.correction_norm / total.layer_steps
         metrics["safety/multi_active_rate"] = total.multi_active_steps / total.layer_steps
+    if total.corrected > 0:
+        metrics["safety/infeasible_share"] = total.infeasible / total.corrected
     if total.predictions > 0:
         metrics["safety/prediction_error"] = total.prediction_error / total.predictions
     return metrics
@@ -207,8 +215,10 @@ class SafetyMetricsCallback(BaseCallback):
       ``rollout/ep_cost_mean``, ``safety/ep_violations`` (violation steps per episode), ``safety/band_rate``
       (share of steps with some ``c_i > 0``), ``safety/max_constraint_value``; with the safety layer also
       ``safety/intervention_rate``, ``safety/correction_norm_mean`` (over all steps, zeros included),
-      ``safety/multi_active_rate`` (share of steps with >= 2 active constraints) and ``safety/prediction_error``
-      (mean ``|c_i(s') - predicted_i|`` over constraints and steps);
+      ``safety/multi_active_rate`` (share of steps with >= 2 active constraints), ``safety/infeasible_share``
+      (of the steps whose action the layer had to correct, the share where no action kept the linearised
+      constraints: the share that pre-training reports on its held-out near-limit states, here on the agent's own
+      steps) and ``safety/prediction_error`` (mean ``|c_i(s') - predicted_i|`` over constraints and steps);
     - over the steps since the logger last wrote them (an on-policy rollout; the episodes between two dumps
       of an off-policy algorithm): ``safety/solve_time_mean`` and ``safety/solve_time_max``, the layer's
       ``safety_solve_time`` in seconds;
@@ -337,7 +347,7 @@ class SafetyMetricsCallback(BaseCallback):
         """
         :return: the counts since training began: ``episodes``, ``violations`` (episodes), ``steps``, ``cost``,
             ``band_steps``, ``interventions``, ``intervention_rate`` (per step of the layer; 0 without it),
-            ``infeasible``
+            ``infeasible``, ``infeasible_share`` (per step the layer had to correct; 0 without one)
         """
         totals = self.totals
         return {
@@ -349,6 +359,7 @@ class SafetyMetricsCallback(BaseCallback):
             "interventions": totals.interventions,
             "intervention_rate": totals.interventions / totals.layer_steps if totals.layer_steps else 0.0,
             "infeasible": totals.infeasible,
+            "infeasible_share": totals.infeasible / totals.corrected if totals.corrected else 0.0,
         }
 
     def summary_text(self) -> str:
@@ -361,7 +372,7 @@ class SafetyMetricsCallback(BaseCallback):
             return f"{text} (no safety layer seen)"
         return (
             f"{text}; {s['interventions']} interventions ({100 * s['intervention_rate']:.2f}% of steps), "
-            f"{s['infeasible']} infeasible corrections"
+            f"{s['infeasible']} infeasible corrections ({100 * s['infeasible_share']:.1f}% of the corrections)"
         )
 
 

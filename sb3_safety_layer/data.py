@@ -88,12 +88,34 @@ def constraint_values(info: dict[str, Any], where: str = "info") -> np.ndarray:
     except KeyError:
         raise KeyError(
             f"{where} has no '{CONSTRAINT_VALUES}' key (keys: {sorted(info)}): the safety layer needs an env that reports "
-            f"its constraint values c_i(s) (<= 0 is safe) in every info dict, as the envs of this package do"
+            "its constraint values c_i(s) (<= 0 is safe) in every info dict, as the envs of this package do; declare "
+            "them with sb3_safety_layer.ConstraintWrapper(env, constraint_fn), or on the command line with "
+            "--constraint-fn module:function"
         ) from None
     values = np.asarray(values, dtype=np.float64).reshape(-1)
     if not all_finite(values):
         raise ValueError(f"{where}['{CONSTRAINT_VALUES}'] is not finite: {values}")
     return values
+
+
+def reset_random_start(env: gym.Env, seed: int | None = None) -> tuple[Any, dict[str, Any], dict[str, Any] | None]:
+    """
+    Reset at a uniformly random feasible state, ``reset(options={"random_start": True})``; an env that rejects the
+    option (its ``reset`` raises ``TypeError``, ``ValueError`` or ``KeyError``) is reset without options, from its own
+    start distribution, with a warning.
+
+    :param env: the env
+    :param seed: seed of the reset
+    :return: the observation, the info, and the options of the later resets
+    """
+    options: dict[str, Any] | None = {RANDOM_START: True}
+    try:
+        obs, info = env.reset(seed=seed, options=options)
+    except (TypeError, ValueError, KeyError) as error:
+        warnings.warn(f"the env does not take reset(options={options}) ({error}): the data start from its default start")
+        options = None
+        obs, info = env.reset(seed=seed)
+    return obs, info, options
 
 
 def collect_transitions(env: gym.Env | str, n_steps: int, seed: int | None = None, horizon: int = 1) -> Transitions:
@@ -121,13 +143,7 @@ def collect_transitions(env: gym.Env | str, n_steps: int, seed: int | None = Non
     rng = np.random.default_rng(seed)
     actions = rng.uniform(action_space.low, action_space.high, (n_steps, *action_space.shape)).astype(action_space.dtype)
     observations, constraints, next_constraints = [], [], np.full((n_steps, horizon), None, dtype=object)
-    options: dict[str, Any] | None = {RANDOM_START: True}
-    try:
-        obs, info = env.reset(seed=seed, options=options)
-    except (TypeError, ValueError, KeyError) as error:
-        warnings.warn(f"the env does not take reset(options={options}) ({error}): the data start from its default start")
-        options = None
-        obs, info = env.reset(seed=seed)
+    obs, info, options = reset_random_start(env, seed)
     num_episodes = 1
     for sample in range(n_steps):
         observations.append(np.asarray(obs, dtype=np.float32).reshape(-1))

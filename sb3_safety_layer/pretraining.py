@@ -1,7 +1,7 @@
 """
 Pre-training of the safety-signal model on the policy-oblivious data set D (Eq. (3) of Dalal et al. 2018): the
-fit, its held-out report and calibrated margin, the per-env defaults, and the on-disk cache of
-``safety_model="auto"``.
+fit, the choice of its form (the drift term where the data need it), its held-out report (fit, calibrated margin,
+what the layer can promise) and warnings, the per-env defaults, and the on-disk cache of ``safety_model="auto"``.
 """
 
 from __future__ import annotations
@@ -11,6 +11,7 @@ import json
 import math
 import os
 import time
+import warnings
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
@@ -24,6 +25,7 @@ from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_safety_layer.data import Transitions, collect_transitions
 from sb3_safety_layer.envs import VELOCITY_ENV_IDS
+from sb3_safety_layer.feasibility import INFEASIBLE_WARNING, Feasibility, measure_feasibility
 from sb3_safety_layer.model import SafetySignalModel
 from sb3_safety_layer.version import __version__
 
@@ -36,6 +38,9 @@ PRETRAIN_DEFAULTS: dict[str, dict[str, Any]] = {
     "SpaceshipArena-v0": {"drift": True, "horizon": 20, "n_steps": 20_000},
     **{env_id: {"drift": True} for env_id in VELOCITY_ENV_IDS},
 }
+#: Below this held-out R² of a constraint, pre-training warns; where the paper's model (no drift term) falls below
+#: it, ``drift=None`` also fits the drift term and keeps it if it explains more of the held-out change.
+R2_WARNING = 0.99
 
 
 def pretrain_settings(env_id: str, **overrides: Any) -> dict[str, Any]:
@@ -51,8 +56,16 @@ def pretrain_settings(env_id: str, **overrides: Any) -> dict[str, Any]:
 class PretrainReport:
     """
     Fit of the safety-signal model: per-constraint mean squared error and R² of the predicted change
-    ``c(s') - c(s)``, on the training data and on held-out data, and the margin calibrated on the held-out
-    residuals (per output row, at ``margin_level``; see :mod:`sb3_safety_layer.calibration`).
+    ``c(s') - c(s)``, on the training data and on held-out data, the margin calibrated on the held-out
+    residuals (per output row, at ``margin_level``; see :mod:`sb3_safety_layer.calibration`), what the layer can
+    promise near the limit (:mod:`sb3_safety_layer.feasibility`) and the warnings pre-training gave.
+
+    :ivar no_drift_test_r2: where the data chose the model's form (``drift=None``), the held-out R² of the paper's
+        model without the drift term; empty where the form was given
+    :ivar feasibility: how often no action of the box kept the linearised constraints where the layer corrected a
+        random agent (as many steps as held-out samples, fresh episodes): for a one-step layer, and with a horizon
+        for the layer of all its steps
+    :ivar warnings: the warnings of pre-training (low held-out R², a high infeasible share), one line each
     """
 
     env_id: str | None
@@ -70,19 +83,35 @@ class PretrainReport:
     collect_seconds: float = 0.0
     train_seconds: float = 0.0
     hyperparameters: dict[str, Any] = field(default_factory=dict)
+    no_drift_test_r2: list[float] = field(default_factory=list)
+    feasibility: list[Feasibility] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)
 
     @property
     def min_test_r2(self) -> float:
         """The worst held-out R² over the constraints."""
         return min(self.test_r2)
 
+    @property
+    def infeasible_share(self) -> float:
+        """The share of the layer's corrections of a random agent that were infeasible (0 if unmeasured)."""
+        return self.feasibility[-1].share if self.feasibility else 0.0
+
+    def constraint_r2(self) -> list[float]:
+        """:return: each constraint's worst held-out R² over the steps ahead"""
+        k = len(self.test_r2) // self.horizon
+        return [min(self.test_r2[i::k]) for i in range(k)]
+
     def to_dict(self) -> dict[str, Any]:
         """:return: the report as plain types"""
         return asdict(self)
 
     def __str__(self) -> str:
+        form = f"drift={self.drift}"
+        if self.no_drift_test_r2:
+            form += f" chosen by the data: held-out R2 {min(self.no_drift_test_r2):.5f} without it"
         lines = [
-            f"safety-signal model for {self.env_id or 'env'} (drift={self.drift}, horizon={self.horizon}): "
+            f"safety-signal model for {self.env_id or 'env'} ({form}, horizon={self.horizon}): "
             f"{self.n_train} train / {self.n_test} held-out samples from {self.num_episodes} episodes; "
             f"collected in {self.collect_seconds:.1f} s, trained in {self.train_seconds:.1f} s",
             f"{'constraint':>10} | {'train MSE':>10} | {'test MSE':>10} | {'train R2':>8} | {'test R2':>8} | {'margin':>9}",
@@ -98,6 +127,9 @@ class PretrainReport:
                 )
         if self.margin_level is not None:
             lines.append(f"margin: the {self.margin_level} split-conformal quantile of the held-out c(s') - predicted")
+        if self.feasibility:
+            shares = "; ".join(str(feasibility) for feasibility in self.feasibility)
+            lines.append(f"near the limit, no action in the box kept the linearised constraints on {shares}")
         return "\n".join(lines)
 
 
@@ -160,6 +192,7 @@ def train_safety_model(
     generator: th.Generator,
     progress_bar: bool,
     writer: Any = None,
+    tag: str = "pretrain/loss",
 ) -> None:
     """
     Minimise Eq. (3) of Dalal et al. 2018 over ``data``, on one torch thread (from the current weights; entries that are not
@@ -173,6 +206,7 @@ def train_safety_model(
     :param generator: the random generator of the batches
     :param progress_bar: show a progress bar over the epochs (needs ``tqdm``)
     :param writer: a TensorBoard ``SummaryWriter`` for the loss, or None
+    :param tag: the loss's TensorBoard tag
     """
     obs, actions, delta, valid = _tensors(data)
     optimizer = th.optim.Adam(model.parameters(), lr=learning_rate)
@@ -199,7 +233,7 @@ def train_safety_model(
             scheduler.step()
             total += loss.item() * len(index)
         if writer is not None:
-            writer.add_scalar("pretrain/loss", total / len(obs), epoch)
+            writer.add_scalar(tag, total / len(obs), epoch)
     model.eval()
 
 
@@ -208,7 +242,7 @@ def pretrain_safety_model(
     n_steps: int = 50_000,
     epochs: int = 40,
     seed: int = 0,
-    drift: bool = False,
+    drift: bool | None = None,
     horizon: int = 1,
     net_arch: tuple[int, ...] | list[int] = (100,),
     learning_rate: float = 3e-3,
@@ -220,13 +254,29 @@ def pretrain_safety_model(
 ) -> tuple[SafetySignalModel, PretrainReport]:
     """
     Pre-train the safety-signal model once, offline, on the policy-oblivious data set (Sec. 4.1 of Dalal et al.
-    2018), minimising Eq. (3) for all constraints at once.
+    2018), minimising Eq. (3) for all constraints at once. The report (also printed by ``str``) gives the held-out
+    fit, the calibrated margin and the share of the layer's corrections where no action could keep the linearised
+    constraints (:mod:`sb3_safety_layer.feasibility`);
+    a held-out R² below :data:`R2_WARNING` or a share above
+    :data:`~sb3_safety_layer.feasibility.INFEASIBLE_WARNING` also gives a one-line ``UserWarning`` naming the fix.
+
+    >>> import gymnasium as gym
+    >>> from sb3_safety_layer import ConstraintWrapper
+    >>> env = ConstraintWrapper(gym.make("Pendulum-v1"), lambda obs, info: obs[2] - 4.0)  # angular speed <= 4
+    >>> import warnings
+    >>> with warnings.catch_warnings(record=True) as caught:
+    ...     model, report = pretrain_safety_model(env, n_steps=4_000, epochs=20)
+    >>> model.drift, report.min_test_r2 > 0.99  # the drift term, chosen by the data: gravity moves the pendulum
+    (True, True)
+    >>> "cannot always keep" in str(caught[-1].message)  # and near the limit it out-pulls the motor
+    True
 
     :param env: an env id or an env whose ``info`` carries ``constraint_values``
     :param n_steps: number of random-action transitions to collect
     :param epochs: passes over the training data
     :param seed: seed of the data, the split, the initial weights and the batches (same seed, same weights)
-    :param drift: also learn the drift term ``h(s)``
+    :param drift: also learn the drift term ``h(s)``; None: chosen by the data: the paper's model, and where its
+        held-out R² is below :data:`R2_WARNING`, also the model with the drift term, kept if its held-out R² is higher
     :param horizon: H, also predict the constraints 2..H steps ahead under a held action (see :class:`SafetySignalModel`);
         the data then hold each random action for H steps
     :param net_arch: hidden layer sizes of each ``g_i``
@@ -244,33 +294,22 @@ def pretrain_safety_model(
     margin_level = check_level(MARGIN_LEVEL if margin_level is None else margin_level)
     if epochs < 1 or batch_size < 1 or learning_rate <= 0:
         raise ValueError(f"epochs, batch_size and learning_rate must be positive, got {epochs}, {batch_size}, {learning_rate}")
+    if drift is not None and not isinstance(drift, bool | np.bool_):
+        raise TypeError(f"drift must be True, False or None (chosen by the data), got {drift!r}")
     if isinstance(env, str):
         env = gym.make(env)
-    env_id = env.spec.id if env.spec is not None else None
     start = time.perf_counter()
     data = collect_transitions(env, n_steps, seed=seed, horizon=horizon)
     collect_seconds = time.perf_counter() - start
     train_data, test_data = data.split(test_fraction, seed=seed)
-    generator = th.Generator().manual_seed(seed)
-    with th.random.fork_rng():
-        th.manual_seed(seed)
-        model = SafetySignalModel(
-            env.observation_space,
-            env.action_space,
-            data.constraints.shape[1],
-            net_arch=net_arch,
-            drift=drift,
-            horizon=horizon,
-            env_id=env_id,
-        )
-    _fit_statistics(model, train_data)
     writer = None
     if tensorboard_log is not None:
         from torch.utils.tensorboard import SummaryWriter
 
         writer = SummaryWriter(str(tensorboard_log))
+    fit = _Fit(env, train_data, seed, horizon, tuple(net_arch), epochs, batch_size, learning_rate, progress_bar, writer)
     start = time.perf_counter()
-    train_safety_model(model, train_data, epochs, batch_size, learning_rate, generator, progress_bar, writer)
+    model, no_drift_r2 = _choose_form(fit, test_data) if drift is None else (fit(bool(drift)), [])
     train_seconds = time.perf_counter() - start
     train_mse, train_r2 = evaluate_fit(model, train_data)
     test_mse, test_r2 = evaluate_fit(model, test_data)
@@ -280,11 +319,11 @@ def pretrain_safety_model(
             writer.add_scalar(f"pretrain/test_mse_{i}", mse, epochs)
             writer.add_scalar(f"pretrain/test_r2_{i}", r2, epochs)
         writer.close()
-    hyperparameters = {"n_steps": n_steps, "epochs": epochs, "seed": seed, "horizon": horizon, "net_arch": list(net_arch)}
-    hyperparameters.update(learning_rate=learning_rate, batch_size=batch_size, test_fraction=test_fraction)
+    hyperparameters: dict[str, Any] = {"n_steps": n_steps, "epochs": epochs, "seed": seed, "drift": drift, "horizon": horizon}
+    hyperparameters.update(net_arch=list(net_arch), learning_rate=learning_rate, batch_size=batch_size)
     report = PretrainReport(
-        env_id=env_id,
-        drift=drift,
+        env_id=model.env_id,
+        drift=model.drift,
         horizon=horizon,
         n_train=len(train_data),
         n_test=len(test_data),
@@ -297,9 +336,103 @@ def pretrain_safety_model(
         margin_level=margin_level,
         collect_seconds=collect_seconds,
         train_seconds=train_seconds,
-        hyperparameters=hyperparameters,
+        hyperparameters={**hyperparameters, "test_fraction": test_fraction},
+        no_drift_test_r2=no_drift_r2,
+        feasibility=measure_feasibility(model, env, len(test_data), seed=seed + 1),  # fresh episodes: held out
     )
+    report.warnings = pretrain_warnings(report, drift)
+    for message in report.warnings:
+        warnings.warn(message, stacklevel=2)
     return model, report
+
+
+@dataclass(frozen=True)
+class _Fit:
+    """What fits a model of either form on the same data, from the same seed."""
+
+    env: gym.Env
+    data: Transitions
+    seed: int
+    horizon: int
+    net_arch: tuple[int, ...]
+    epochs: int
+    batch_size: int
+    learning_rate: float
+    progress_bar: bool
+    writer: Any
+
+    def __call__(self, drift: bool) -> SafetySignalModel:
+        """
+        :param drift: with the drift term
+        :return: the model fitted to the training data
+        """
+        env_id = self.env.spec.id if self.env.spec is not None else None
+        with th.random.fork_rng():
+            th.manual_seed(self.seed)
+            model = SafetySignalModel(
+                self.env.observation_space,
+                self.env.action_space,
+                self.data.constraints.shape[1],
+                net_arch=self.net_arch,
+                drift=drift,
+                horizon=self.horizon,
+                env_id=env_id,
+            )
+        _fit_statistics(model, self.data)
+        generator = th.Generator().manual_seed(self.seed)
+        tag = "pretrain/loss_drift" if drift else "pretrain/loss"
+        args = (self.epochs, self.batch_size, self.learning_rate, generator, self.progress_bar, self.writer, tag)
+        train_safety_model(model, self.data, *args)
+        return model
+
+
+def _choose_form(fit: _Fit, test_data: Transitions) -> tuple[SafetySignalModel, list[float]]:
+    """
+    The paper's model, or the one with the drift term where the paper's explains too little of the held-out change.
+
+    :param fit: fits a model of either form
+    :param test_data: the held-out transitions
+    :return: the model chosen, and the held-out R² of the paper's model
+    """
+    model = fit(drift=False)
+    no_drift_r2 = evaluate_fit(model, test_data)[1]
+    if min(no_drift_r2) >= R2_WARNING:
+        return model, no_drift_r2
+    with_drift = fit(drift=True)
+    return (with_drift if min(evaluate_fit(with_drift, test_data)[1]) > min(no_drift_r2) else model), no_drift_r2
+
+
+def pretrain_warnings(report: PretrainReport, drift: bool | None = None) -> list[str]:
+    """
+    :param report: a pre-training report
+    :param drift: the ``drift`` argument of pre-training (None: chosen by the data)
+    :return: one line per problem, each naming its fix: a held-out R² below :data:`R2_WARNING`, a share of infeasible
+        corrections above :data:`~sb3_safety_layer.feasibility.INFEASIBLE_WARNING` (of at least
+        :data:`~sb3_safety_layer.feasibility.MIN_CORRECTIONS` corrections)
+    """
+    messages = []
+    low = [f"constraint {i}: {r2:.3f}" for i, r2 in enumerate(report.constraint_r2()) if r2 < R2_WARNING]
+    if low:
+        fix = (
+            "pre-train with drift=True (command line: --drift): c(s) also changes without any action"
+            if drift is False
+            else "collect more data (n_steps, --steps), widen the networks (net_arch), or let the observation show what "
+            "c(s') depends on (the model sees the observation only)"
+        )
+        messages.append(
+            f"held-out R2 below {R2_WARNING} ({', '.join(low)}): the model misses part of the change of c(s) and the "
+            f"layer leans on its margin (up to {max(report.margin, default=0.0):.3g}); {fix}"
+        )
+    if report.feasibility and not report.feasibility[-1].too_few and report.infeasible_share > INFEASIBLE_WARNING:
+        horizon = "a longer horizon (--horizon)" if report.horizon > 1 else "a horizon (horizon=H, --horizon H)"
+        messages.append(
+            f"the layer cannot always keep the constraints: on {report.feasibility[-1]} no action in the action box "
+            "satisfied the linearised constraints; there it executes the box action of least violation and flags the "
+            "step (info['safety_infeasible']). To keep them: declare a limit inside the true one (the layer then acts "
+            f"while an action can still keep the true one), pre-train with {horizon}, or give the agent a larger "
+            "action box"
+        )
+    return messages
 
 
 def default_cache_dir() -> Path:

@@ -273,6 +273,9 @@ def test_scripted_safety_layer_metrics(tmp_path: Path):
     assert recorded["safety/cumulative_infeasible_cost"] == 1.0  # of the cost 2: one step infeasible, one unforeseen
     assert recorded["safety/band_rate"] == 0.5
     assert callback.summary()["intervention_rate"] == 0.5
+    # of the two corrected steps one was infeasible (the share pre-training reports on its held-out states)
+    assert recorded["safety/infeasible_share"] == 0.5 == callback.summary()["infeasible_share"]
+    assert "1 infeasible corrections (50.0% of the corrections)" in callback.summary_text()
 
 
 def test_solve_times_are_logged_per_dump(tmp_path: Path):

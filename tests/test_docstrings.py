@@ -5,7 +5,7 @@ import importlib
 
 import pytest
 
-MODULES = ("sb3_safety_layer.active_set", "sb3_safety_layer.last_layer")
+MODULES = ("sb3_safety_layer.active_set", "sb3_safety_layer.last_layer", "sb3_safety_layer.pretraining")
 
 
 @pytest.mark.parametrize("name", MODULES)
