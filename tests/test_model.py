@@ -43,6 +43,8 @@ def test_collect_transitions_shapes_and_random_starts():
 def test_ball_model_matches_true_dynamics(fixture, request):
     model, report = request.getfixturevalue(fixture)
     assert report.min_test_r2 >= 0.99
+    assert not model.drift and report.no_drift_test_r2 == report.test_r2  # the paper's model fits: no drift term
+    assert report.feasibility[0].share < 0.05  # the ball's velocity is the action: the layer can always keep it
     d = model.action_dim
     true_g = np.zeros((2 * d, d))
     for axis in range(d):
@@ -109,8 +111,9 @@ def test_numpy_fast_path_equals_torch(ball3d):
 
 
 def test_load_state_dict_refreshes_the_numpy_path():
-    model, _ = pretrain_safety_model("Ball1D-v0", seed=6, n_steps=500, epochs=1)
-    other, _ = pretrain_safety_model("Ball1D-v0", seed=7, n_steps=500, epochs=1)
+    # one form given: an epoch on 500 samples fits too little for the data to choose the same form for both seeds
+    model, _ = pretrain_safety_model("Ball1D-v0", seed=6, n_steps=500, epochs=1, drift=False)
+    other, _ = pretrain_safety_model("Ball1D-v0", seed=7, n_steps=500, epochs=1, drift=False)
     obs = collect_transitions("Ball1D-v0", 20, seed=2).observations
     before = model.predict(obs)[0].copy()
     model.load_state_dict(other.state_dict())
