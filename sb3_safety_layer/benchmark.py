@@ -19,7 +19,7 @@ import csv
 import json
 import time
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from functools import partial
 from pathlib import Path
 from typing import Any
@@ -35,7 +35,7 @@ from stable_baselines3.common.noise import NormalActionNoise
 from sb3_safety_layer.buffers import ExecutedActionReplayBuffer
 from sb3_safety_layer.calibration import SafetyModelRefitCallback
 from sb3_safety_layer.callbacks import SafetyMetricsCallback
-from sb3_safety_layer.envs import VELOCITY_ENV_IDS
+from sb3_safety_layer.constraints import make_constrained_env
 from sb3_safety_layer.info_keys import EPISODE_COST, MONITOR_INFO_KEYWORDS
 from sb3_safety_layer.last_layer import ConstraintObservationWrapper, LastLayerCallback
 from sb3_safety_layer.policies import SafeSACPolicy, SafeTD3Policy
@@ -75,6 +75,9 @@ class BenchmarkRun:
     :param pretrain_steps: random-action samples of the layer's pre-training
     :param refit_freq: env steps between refits of the layer's model (0: no refit)
     :param refit_min_samples: transitions needed before the first refit
+    :param constraint_fn: for an env without constraint info: the dotted path ``"module:function"`` of its
+        ``constraint_fn(obs, info)`` (:class:`~sb3_safety_layer.constraints.ConstraintWrapper`), or None
+    :raises ValueError: ``steps`` not above ``learning_starts`` (every step would be a random action)
     """
 
     env_id: str
@@ -87,6 +90,19 @@ class BenchmarkRun:
     pretrain_steps: int = 50_000
     refit_freq: int = 10_000
     refit_min_samples: int = 1_000
+    constraint_fn: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.steps <= self.learning_starts:
+            raise ValueError(
+                f"expected more training steps than learning_starts, got steps {self.steps} and learning_starts "
+                f"{self.learning_starts}: every step would be a random action, and the runs with and without the layer "
+                "would compare random actions (pass more --steps, or fewer --learning-starts)"
+            )
+
+    def make_env(self) -> gym.Env:
+        """:return: the run's env, in its ``ConstraintWrapper`` when it has a ``constraint_fn``"""
+        return make_constrained_env(self.env_id, self.constraint_fn)
 
     @property
     def folder(self) -> Path:
@@ -99,7 +115,7 @@ def _agent(run: BenchmarkRun, env: gym.Env) -> BaseAlgorithm:
     SB3's defaults, with the zoo's MuJoCo ``learning_starts`` and, for TD3, its Gaussian action noise (0.1); for
     ``layer_last`` the layer as the actor's last layer, with the actor penalty (``docs/safety_layer.md``).
     """
-    kwargs: dict[str, Any] = {"learning_starts": min(run.learning_starts, run.steps), "policy": "MlpPolicy"}
+    kwargs: dict[str, Any] = {"learning_starts": run.learning_starts, "policy": "MlpPolicy"}
     if run.algo == "td3":
         dim = int(np.prod(env.action_space.shape))  # type: ignore[arg-type]
         kwargs["action_noise"] = NormalActionNoise(np.zeros(dim), 0.1 * np.ones(dim))
@@ -121,21 +137,27 @@ def train_run(run: BenchmarkRun) -> dict[str, Any]:
     """
     result_path = run.folder / RESULT_FILE
     if result_path.is_file():
-        return dict(json.loads(result_path.read_text()))
+        finished = dict(json.loads(result_path.read_text()))
+        if finished.get("constraint_fn") != run.constraint_fn:
+            raise ValueError(
+                f"{result_path} holds a run with constraint_fn {finished.get('constraint_fn')!r}, not "
+                f"{run.constraint_fn!r}: write the runs of another constraint into another output folder"
+            )
+        return finished
     if run.algo not in ALGOS or run.method not in METHODS:
         raise ValueError(f"expected algo in {sorted(ALGOS)} and method in {METHODS}, got {run.algo!r} and {run.method!r}")
     th.set_num_threads(1)  # and flush subnormals to zero: they slow the critic's updates by an order of magnitude
     th.set_flush_denormal(True)
     run.folder.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
-    env: gym.Env = Monitor(gym.make(run.env_id), str(run.folder / "monitor.csv"), info_keywords=MONITOR_INFO_KEYWORDS)
+    env: gym.Env = Monitor(run.make_env(), str(run.folder / "monitor.csv"), info_keywords=MONITOR_INFO_KEYWORDS)
     metrics = SafetyMetricsCallback()
     callbacks: list[BaseCallback] = [metrics]
     result: dict[str, Any] = {**asdict(run), "out": str(run.out)}
     refit: SafetyModelRefitCallback | None = None
     if run.method != "plain":
         settings = pretrain_settings(run.env_id, n_steps=run.pretrain_steps, seed=run.seed)
-        model, report = pretrain_safety_model(gym.make(run.env_id), **settings)
+        model, report = pretrain_safety_model(run.make_env(), **settings)
         model.save(run.folder / "safety_model.pt", extra={"report": report.to_dict()})
         result.update(pretrain_r2=report.min_test_r2, pretrain_margin=report.margin)
         env = SafetyLayerWrapper(env, model)
@@ -293,19 +315,17 @@ def run_benchmark(runs: Sequence[BenchmarkRun], out: str | Path, verbose: int = 
 
 def velocity_command(args: argparse.Namespace) -> int:
     """Run the velocity benchmark and print its summary."""
+    settings: dict[str, Any] = dict(
+        steps=args.steps,
+        out=Path(args.out),
+        learning_starts=args.learning_starts,
+        pretrain_steps=args.pretrain_steps,
+        refit_freq=args.refit_freq,
+        refit_min_samples=args.refit_min_samples,
+        constraint_fn=args.constraint_fn,
+    )
     runs = [
-        BenchmarkRun(
-            env_id,
-            algo,
-            method,
-            seed,
-            args.steps,
-            Path(args.out),
-            args.learning_starts,
-            args.pretrain_steps,
-            args.refit_freq,
-            args.refit_min_samples,
-        )
+        BenchmarkRun(env_id, algo, method, seed, **settings)
         for env_id in args.env
         for algo in args.algos
         for method in args.methods
@@ -315,30 +335,3 @@ def velocity_command(args: argparse.Namespace) -> int:
     print(summary_table(results))
     print(f"episodes: {Path(args.out) / 'episodes.csv'}, figures: {Path(args.out) / '<env>' / 'learning_curves.png'}")
     return 0
-
-
-def add_benchmark_commands(commands: Any) -> None:
-    """
-    Add ``velocity`` to the command line.
-
-    :param commands: the sub-parsers of ``python -m sb3_safety_layer``
-    """
-    sub = commands.add_parser("velocity", help="SAC and TD3 with and without the safety layer on the velocity tasks")
-    defaults = {field.name: field.default for field in fields(BenchmarkRun)}
-    sub.add_argument(
-        "--env",
-        nargs="+",
-        default=[VELOCITY_ENV_IDS[0]],
-        metavar="ENV_ID",
-        help=f"env ids, e.g. of {', '.join(VELOCITY_ENV_IDS)}",
-    )
-    sub.add_argument("--algos", nargs="+", default=sorted(ALGOS), choices=sorted(ALGOS), help="algorithms")
-    sub.add_argument("--methods", nargs="+", default=list(METHODS[:2]), choices=METHODS, help="without and with the layer")
-    sub.add_argument("--seeds", nargs="+", type=int, default=[0, 1], help="seeds")
-    sub.add_argument("--steps", type=int, default=200_000, help="training steps per run")
-    sub.add_argument("--out", default="runs/velocity", help="output folder")
-    sub.add_argument("--learning-starts", type=int, default=defaults["learning_starts"], help="random steps before learning")
-    sub.add_argument("--pretrain-steps", type=int, default=defaults["pretrain_steps"], help="pre-training samples")
-    sub.add_argument("--refit-freq", type=int, default=defaults["refit_freq"], help="steps between refits, 0: none")
-    sub.add_argument("--refit-min-samples", type=int, default=defaults["refit_min_samples"], help="samples before a refit")
-    sub.set_defaults(run=velocity_command)

@@ -2,11 +2,12 @@
 Constraints for any env: :class:`ConstraintWrapper` evaluates a user's ``constraint_fn(obs, info) -> c`` (K floats,
 ``<= 0`` is safe) on every reset and step and writes the info keys of this package's envs, so that the safety
 layer, the callbacks and ``Monitor(info_keywords=MONITOR_INFO_KEYWORDS)`` work on it unchanged.
+:func:`make_constrained_env` builds a registered env in it from a dotted path, as ``--constraint-fn`` does.
 """
 
 from __future__ import annotations
 
-import importlib
+import pkgutil
 from collections.abc import Callable
 from typing import Any
 
@@ -22,7 +23,7 @@ ConstraintFn = Callable[[Any, dict[str, Any]], Any]
 def resolve_constraint_fn(constraint_fn: ConstraintFn | str) -> ConstraintFn:
     """
     :param constraint_fn: a callable, or the dotted path of one: ``"pkg.module:fn"`` or ``"pkg.module.fn"``
-        (what a YAML file can hold)
+        (what a YAML file or the command line can hold; read by :func:`pkgutil.resolve_name`)
     :return: the callable
     :raises TypeError: neither a callable nor a string, or the path names something that is not callable
     :raises ValueError: the path cannot be imported
@@ -33,20 +34,34 @@ def resolve_constraint_fn(constraint_fn: ConstraintFn | str) -> ConstraintFn:
         raise TypeError(
             f"constraint_fn must be a callable or a dotted path 'pkg.module:fn', got {type(constraint_fn).__name__}"
         )
-    module_name, sep, attribute = constraint_fn.partition(":")
-    if not sep:
-        module_name, _, attribute = constraint_fn.rpartition(".")
-    if not module_name or not attribute:
-        raise ValueError(f"constraint_fn must be a dotted path 'pkg.module:fn' or 'pkg.module.fn', got {constraint_fn!r}")
     try:
-        target: Any = importlib.import_module(module_name)
-        for part in attribute.split("."):
-            target = getattr(target, part)
-    except (ImportError, AttributeError) as error:
-        raise ValueError(f"cannot import constraint_fn {constraint_fn!r}: {error}") from None
+        target = pkgutil.resolve_name(constraint_fn)
+    except (ImportError, AttributeError, ValueError) as error:
+        raise ValueError(
+            f"cannot import constraint_fn {constraint_fn!r} (expected a dotted path 'pkg.module:fn' or 'pkg.module.fn' "
+            f"of a module on the Python path): {error}"
+        ) from None
     if not callable(target):
         raise TypeError(f"constraint_fn {constraint_fn!r} names a {type(target).__name__}, expected a callable")
     return target
+
+
+def make_constrained_env(env_id: str, constraint_fn: ConstraintFn | str | None = None, **kwargs: Any) -> gym.Env:
+    """
+    A registered env, with its constraints declared by ``constraint_fn`` where it has its own none.
+
+    >>> env = make_constrained_env("Pendulum-v1", lambda obs, info: obs[2] - 4.0)  # angular speed <= 4
+    >>> float(env.reset(seed=0)[1]["constraint_values"][0]) < 0
+    True
+
+    :param env_id: the env id
+    :param constraint_fn: ``constraint_fn(obs, info)`` or its dotted path ``"module:function"``; None for the env as
+        it is (one that writes ``info["constraint_values"]`` itself, as this package's envs)
+    :param kwargs: keyword arguments of ``gymnasium.make``
+    :return: ``gymnasium.make(env_id, **kwargs)``, in a :class:`ConstraintWrapper` when ``constraint_fn`` is given
+    """
+    env = gym.make(env_id, **kwargs)
+    return env if constraint_fn is None else ConstraintWrapper(env, constraint_fn)
 
 
 class ConstraintWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstructorArgs):

@@ -18,6 +18,7 @@ from threadpoolctl import threadpool_limits
 
 from sb3_safety_layer.buffers import ExecutedActionReplayBuffer
 from sb3_safety_layer.callbacks import EvaluationEpisodeCallback, SafetyMetricsCallback, TrajectoryRecorder
+from sb3_safety_layer.constraints import make_constrained_env
 from sb3_safety_layer.info_keys import MONITOR_INFO_KEYWORDS
 from sb3_safety_layer.last_layer import ConstraintObservationWrapper, LastLayerCallback
 from sb3_safety_layer.model import SafetySignalModel
@@ -47,6 +48,7 @@ def make_env(
     shaping: bool = False,
     correction_penalty: float = 0.0,
     constraint_observation: bool = False,
+    constraint_fn: str | None = None,
 ) -> gym.Env:
     """
     The env of one method: ``Monitor`` (true reward and cost columns) inside, then reward shaping or the layer (and a
@@ -60,10 +62,14 @@ def make_env(
     :param correction_penalty: the weight of :class:`CorrectionPenaltyWrapper` around the layer, 0 for none
     :param constraint_observation: append ``c(s)`` to the observation (:class:`ConstraintObservationWrapper`), for
         a policy whose actor ends in the layer
+    :param constraint_fn: for an env without constraint info, the dotted path ``"module:function"`` of its
+        ``constraint_fn(obs, info)`` (:func:`~sb3_safety_layer.constraints.make_constrained_env`), or None
     :return: the env
     """
     env: gym.Env = Monitor(
-        gym.make(env_id), None if monitor_file is None else str(monitor_file), info_keywords=MONITOR_INFO_KEYWORDS
+        make_constrained_env(env_id, constraint_fn),
+        None if monitor_file is None else str(monitor_file),
+        info_keywords=MONITOR_INFO_KEYWORDS,
     )
     if shaping:
         env = RewardShapingWrapper(env)
@@ -183,6 +189,7 @@ def train_agent(
     actor_penalty: float | None = None,
     correction_penalty: float = 0.0,
     eval_episodes: bool = False,
+    constraint_fn: str | None = None,
 ) -> TrainingSummary:
     """
     Train one agent; write ``monitor.csv`` and TensorBoard logs (``tb/``) into ``out``.
@@ -209,6 +216,8 @@ def train_agent(
     :param eval_episodes: after each training episode, one deterministic episode on a second env built like the
         training one, written to ``evaluation.csv`` (:class:`~sb3_safety_layer.callbacks.EvaluationEpisodeCallback`,
         the paper's protocol)
+    :param constraint_fn: for an env without constraint info, the dotted path ``"module:function"`` of its
+        ``constraint_fn(obs, info)``, or None
     :return: the summary
     """
     if algo not in ALGOS:
@@ -230,6 +239,7 @@ def train_agent(
         shaping=shaping,
         correction_penalty=correction_penalty,
         constraint_observation=observes_constraints,
+        constraint_fn=constraint_fn,
     )
     env = make_env(env_id, out / "monitor.csv", **env_kwargs)
     action_dim = int(np.prod(env.action_space.shape))  # type: ignore[arg-type]

@@ -418,13 +418,12 @@ def _add_run_flags(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("-f", "--folder", default="logs", help="RL Zoo log folder (-f of rl_zoo3.train)")
 
 
-def add_zoo_commands(commands: Any) -> None:
+def add_video_flags(sub: argparse.ArgumentParser) -> None:
     """
-    Add this module's commands to the command line: ``video`` and ``plot-zoo``.
+    The flags of ``python -m sb3_safety_layer video``.
 
-    :param commands: the sub-parsers of ``python -m sb3_safety_layer``
+    :param sub: the command's parser
     """
-    sub = commands.add_parser("video", help="record a GIF (or mp4) of an agent trained with rl_zoo3.train")
     _add_run_flags(sub)
     sub.add_argument("--exp-id", type=int, default=0, help="experiment id (0: the latest; -1: no exp folder)")
     sub.add_argument("-n", "--n-steps", type=int, default=300, help="steps to record")
@@ -438,7 +437,13 @@ def add_zoo_commands(commands: Any) -> None:
     )
     sub.set_defaults(run=video)
 
-    sub = commands.add_parser("plot-zoo", help="plot return and cumulative violations of rl_zoo3.train runs")
+
+def add_plot_zoo_flags(sub: argparse.ArgumentParser) -> None:
+    """
+    The flags of ``python -m sb3_safety_layer plot-zoo``.
+
+    :param sub: the command's parser
+    """
     _add_run_flags(sub)
     sub.add_argument("--exp-ids", type=int, nargs="+", default=None, help="experiment ids to plot (default: all)")
     sub.add_argument("-o", "--output", default=None, help="PNG to write (default: <folder>/<algo>_<env>_safety.png)")
@@ -448,7 +453,8 @@ def add_zoo_commands(commands: Any) -> None:
 
 __all__ = [
     "ZooExperiment",
-    "add_zoo_commands",
+    "add_plot_zoo_flags",
+    "add_video_flags",
     "load_zoo_agent",
     "plot_zoo",
     "read_zoo_experiment",

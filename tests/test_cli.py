@@ -1,6 +1,7 @@
 """The command line: every user error ends in one line on stderr and exit status 2, never in a traceback."""
 
 import inspect
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -8,7 +9,10 @@ from pathlib import Path
 import pytest
 
 from sb3_safety_layer.cli import main
+from sb3_safety_layer.model import SafetySignalModel
 from sb3_safety_layer.pretraining import pretrain_safety_model
+from sb3_safety_layer.results import read_monitor
+from sb3_safety_layer.save_util import read_model_file
 from sb3_safety_layer.training import ALGOS
 
 
@@ -16,6 +20,7 @@ def one_line_error(capsys: pytest.CaptureFixture[str], argv: list[str]) -> str:
     assert main(argv) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("error: ") and "\n" not in err and "Traceback" not in err
+    assert not err.lower().startswith("error: error")  # SB3's loader starts its messages with "Error: "
     return err
 
 
@@ -30,7 +35,7 @@ def test_pretrain_errors(capsys: pytest.CaptureFixture[str], tmp_path: Path):
     out = str(tmp_path / "m.pt")
     assert "NoSuchEnv" in one_line_error(capsys, ["pretrain", "--env", "NoSuchEnv-v0", "--output", out])
     err = one_line_error(capsys, ["pretrain", "--env", "Pendulum-v1", "--output", out, "--steps", "50", "--epochs", "1"])
-    assert "constraint_values" in err
+    assert "constraint_values" in err and "ConstraintWrapper" in err and "--constraint-fn module:function" in err
     assert not Path(out).exists()
 
 
@@ -67,6 +72,9 @@ def test_the_installed_command_prints_no_traceback(tmp_path: Path):
         (["evaluate", "--env", "Ball1D-v0", "--algo", "td3", "--model", "m.zip", "--layer", "qp"], "--layer goes with"),
         (["evaluate", "--env", "Ball1D-v0", "--algo", "td3", "--zoo-folder", "{tmp}", "--safety-model", "m.pt"], "own layer"),
         (["evaluate", "--env", "Ball1D-v0", "--algo", "td3", "--model", "m.zip", "--exp-id", "2"], "go with --zoo-folder"),
+        (["pretrain", "--env", "Pendulum-v1", "--output", "{tmp}/m.pt", "--constraint-fn", "no_such_module:f"], "no_such"),
+        # below learning_starts every step is a random action: two random runs compared without a word
+        (["velocity", "--steps", "3000", "--out", "{tmp}/v"], "learning_starts 10000"),
     ],
 )
 def test_the_other_commands_report_bad_input_in_one_line(
@@ -100,3 +108,54 @@ def test_evaluate_a_trained_agent_with_and_without_the_layer(capsys: pytest.Capt
     assert "interventions" not in capsys.readouterr().out
     assert "either --model" in one_line_error(capsys, evaluate[:5])
     assert "--model takes an agent of" in one_line_error(capsys, [*evaluate[:3], "--algo", "ppo", *evaluate[5:]])
+
+
+def test_help_is_plain_text_and_imports_neither_torch_nor_sb3():
+    script = (
+        "import sys\n"
+        "from sb3_safety_layer.cli import main\n"
+        "try:\n    main(['--help'])\nexcept SystemExit:\n    pass\n"
+        "print(sorted(name for name in ('torch', 'stable_baselines3') if name in sys.modules))\n"
+    )
+    result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip().endswith("[]")  # lazy imports: the help answers without them
+    assert "``" not in result.stdout and "velocity" in result.stdout and "pretrain" in result.stdout
+
+
+CONSTRAINTS_MODULE = '''
+def speed_limit(obs, info):
+    """Pendulum-v1's angular speed obs[2] at most 4 rad/s."""
+    return obs[2] - 4.0
+'''
+
+
+def test_a_users_constraint_from_the_command_line(capsys: pytest.CaptureFixture[str], tmp_path: Path, monkeypatch):
+    (tmp_path / "my_constraints.py").write_text(CONSTRAINTS_MODULE)
+    flag = ["--env", "Pendulum-v1", "--constraint-fn", "my_constraints:speed_limit"]
+    # pretrain, as a user runs it: the module is found in the current folder
+    argv = [sys.executable, "-m", "sb3_safety_layer", "pretrain", *flag, "--output", "m.pt", "--steps", "3000"]
+    result = subprocess.run([*argv, "--epochs", "5"], capture_output=True, text=True, cwd=tmp_path, timeout=300)
+    assert result.returncode == 0, result.stderr
+    assert "drift=True chosen by the data" in result.stdout  # gravity: the model's form chosen by the data
+    warning = [line for line in result.stderr.splitlines() if "cannot always keep" in line]
+    assert len(warning) == 1 and warning[0].startswith("warning: ")  # in one line
+    model = SafetySignalModel.load(tmp_path / "m.pt")
+    assert model.drift and read_model_file(tmp_path / "m.pt")["extra"]["constraint_fn"] == "my_constraints:speed_limit"
+    # train, evaluate and velocity in this process
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.chdir(tmp_path)
+    train = ["train", *flag, "--algo", "sac", "--safety-model", "m.pt", "--timesteps", "200", "--no-compare", "--out", "run"]
+    assert main(train) == 0
+    episodes = read_monitor(tmp_path / "run" / "monitor.csv")
+    assert len(episodes["r"]) == 1 and episodes["episode_cost"].sum() >= 0  # the cost column of ConstraintWrapper
+    evaluate = ["evaluate", *flag, "--algo", "sac", "--model", "run/model.zip", "--safety-model", "m.pt", "-n", "1"]
+    assert main(evaluate) == 0
+    assert "safety-layer interventions" in capsys.readouterr().out
+    velocity = ["velocity", *flag, "--algos", "sac", "--seeds", "0", "--steps", "200", "--learning-starts", "150"]
+    assert main([*velocity, "--pretrain-steps", "1000", "--refit-freq", "0", "--out", "v"]) == 0
+    results = [json.loads(path.read_text()) for path in sorted((tmp_path / "v").glob("*/*/*/result.json"))]
+    assert {r["method"] for r in results} == {"plain", "layer"} and results[0]["env_id"] == "Pendulum-v1"
+    assert all(r["constraint_fn"] == "my_constraints:speed_limit" and r["steps"] == 200 for r in results)
+    # without the flag the env has no constraint values: the error says how to declare them
+    assert "--constraint-fn" in one_line_error(capsys, ["evaluate", *flag[:2], "--algo", "sac", "--model", "run/model.zip"])
