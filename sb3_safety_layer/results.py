@@ -160,7 +160,7 @@ def plot_learning_curves(
     of over-limit steps (the cost), for envs that go on after a violation. Draws on a new ``Figure`` without pyplot,
     so the process's matplotlib backend is left alone (save it with ``figure.savefig``).
 
-    :param title: the title's prefix, e.g. the env id
+    :param title: the figure's title, e.g. the env id (above the panels, whose titles say what they show)
     :param by_method: per method, the monitor columns (:func:`read_monitor`) of each of its runs; runs without a
         finished episode are left out
     :param plateau: a return to mark as the paper's plateau, or None
@@ -191,8 +191,9 @@ def plot_learning_curves(
         if against == "episode"
         else ("training steps", "over-limit steps", "cumulative training cost")
     )
-    left.set(xlabel=xlabel, ylabel=return_label, title=f"{title}: {return_label}")
-    right.set(xlabel=xlabel, ylabel=count, title=f"{title}: {what}")
+    figure.suptitle(title)  # once, above both panels: a long env id does not cut the panels' titles
+    left.set(xlabel=xlabel, ylabel=return_label, title=return_label)
+    right.set(xlabel=xlabel, ylabel=count, title=what)
     if against == "episode":
         for axis in (left.xaxis, right.xaxis, right.yaxis):
             axis.set_major_locator(MaxNLocator(integer=True))

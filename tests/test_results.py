@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+from matplotlib.backends.backend_agg import FigureCanvasAgg
 
 from sb3_safety_layer.results import (
     cumulative_cost,
@@ -51,3 +52,16 @@ def test_curves_against_timesteps_average_runs_of_other_episode_lengths(tmp_path
     assert save_figure(lambda: figure, tmp_path / "f.png").stat().st_size > 1000
     with pytest.raises(ValueError, match="against"):
         plot_learning_curves("x", {"a": [short]}, against="seconds")
+
+
+@pytest.mark.parametrize("against", ["episode", "timesteps"])
+def test_titles_fit_with_a_long_env_id(against):
+    run = episodes([1, 2, 3], [10, 20, 30], [0, 5, 2])
+    label = "SAC on SB3SafeHalfCheetahVelocity-v0"  # plot-zoo's title; the velocity figure's is the env id
+    figure = plot_learning_curves(label, {"SAC layer (10 runs)": [run, run]}, against=against)
+    renderer = FigureCanvasAgg(figure).get_renderer()
+    figure.draw(renderer)
+    assert figure.get_suptitle() == label
+    for axis in figure.axes:  # each panel's title lies within its panel (it was cut at the figure's middle before)
+        title, panel = axis.title.get_window_extent(renderer), axis.get_window_extent(renderer)
+        assert label not in axis.get_title() and panel.x0 <= title.x0 and title.x1 <= panel.x1
