@@ -106,12 +106,20 @@ class PretrainReport:
         """:return: the report as plain types"""
         return asdict(self)
 
+    def form(self) -> str:
+        """:return: the model's form, and how the data chose it"""
+        if not self.no_drift_test_r2:
+            return f"drift={self.drift}"
+        r2 = min(self.no_drift_test_r2)
+        if self.drift:
+            return f"drift=True, chosen by the data: held-out R2 {r2:.5f} without it"
+        if r2 >= R2_WARNING:
+            return f"drift=False, chosen by the data: the paper's model fits, held-out R2 {r2:.5f}"
+        return "drift=False, chosen by the data: no better with the drift term"
+
     def __str__(self) -> str:
-        form = f"drift={self.drift}"
-        if self.no_drift_test_r2:
-            form += f" chosen by the data: held-out R2 {min(self.no_drift_test_r2):.5f} without it"
         lines = [
-            f"safety-signal model for {self.env_id or 'env'} ({form}, horizon={self.horizon}): "
+            f"safety-signal model for {self.env_id or 'env'} ({self.form()}, horizon={self.horizon}): "
             f"{self.n_train} train / {self.n_test} held-out samples from {self.num_episodes} episodes; "
             f"collected in {self.collect_seconds:.1f} s, trained in {self.train_seconds:.1f} s",
             f"{'constraint':>10} | {'train MSE':>10} | {'test MSE':>10} | {'train R2':>8} | {'test R2':>8} | {'margin':>9}",

@@ -137,7 +137,7 @@ def test_a_users_constraint_from_the_command_line(capsys: pytest.CaptureFixture[
     argv = [sys.executable, "-m", "sb3_safety_layer", "pretrain", *flag, "--output", "m.pt", "--steps", "3000"]
     result = subprocess.run([*argv, "--epochs", "5"], capture_output=True, text=True, cwd=tmp_path, timeout=300)
     assert result.returncode == 0, result.stderr
-    assert "drift=True chosen by the data" in result.stdout  # gravity: the model's form chosen by the data
+    assert "drift=True, chosen by the data" in result.stdout  # gravity: the model's form chosen by the data
     warning = [line for line in result.stderr.splitlines() if "cannot always keep" in line]
     assert len(warning) == 1 and warning[0].startswith("warning: ")  # in one line
     model = SafetySignalModel.load(tmp_path / "m.pt")

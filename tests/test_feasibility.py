@@ -52,7 +52,7 @@ def test_the_data_choose_the_drift_term_where_the_constraint_needs_it(pendulum_f
     assert min(report.no_drift_test_r2) < 0.5
     assert model.drift and report.drift and report.min_test_r2 >= R2_WARNING
     assert model.predict(np.array([0.0, 1.0, 0.0], dtype=np.float32))[1][0] > 0.1  # pendulum at 90°: it falls
-    assert "drift=True chosen by the data" in str(report)
+    assert "drift=True, chosen by the data" in str(report)
 
 
 def test_a_low_r2_warns_and_names_the_fix():

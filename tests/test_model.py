@@ -44,6 +44,7 @@ def test_ball_model_matches_true_dynamics(fixture, request):
     model, report = request.getfixturevalue(fixture)
     assert report.min_test_r2 >= 0.99
     assert not model.drift and report.no_drift_test_r2 == report.test_r2  # the paper's model fits: no drift term
+    assert "drift=False, chosen by the data: the paper's model fits" in str(report)
     assert report.feasibility[0].share < 0.05  # the ball's velocity is the action: the layer can always keep it
     d = model.action_dim
     true_g = np.zeros((2 * d, d))
