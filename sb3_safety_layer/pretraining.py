@@ -264,8 +264,7 @@ def pretrain_safety_model(
     Pre-train the safety-signal model once, offline, on the policy-oblivious data set (Sec. 4.1 of Dalal et al.
     2018), minimising Eq. (3) for all constraints at once. The report (also printed by ``str``) gives the held-out
     fit, the calibrated margin and the share of the layer's corrections where no action could keep the linearised
-    constraints (:mod:`sb3_safety_layer.feasibility`);
-    a held-out R² below :data:`R2_WARNING` or a share above
+    constraints (:mod:`sb3_safety_layer.feasibility`); a held-out R² below :data:`R2_WARNING` or a share above
     :data:`~sb3_safety_layer.feasibility.INFEASIBLE_WARNING` also gives a one-line ``UserWarning`` naming the fix.
 
     >>> import gymnasium as gym
