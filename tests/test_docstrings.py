@@ -5,7 +5,13 @@ import importlib
 
 import pytest
 
-MODULES = ("sb3_safety_layer.active_set", "sb3_safety_layer.last_layer", "sb3_safety_layer.pretraining")
+MODULES = (
+    "sb3_safety_layer.active_set",
+    "sb3_safety_layer.last_layer",
+    "sb3_safety_layer.pretraining",
+    "sb3_safety_layer.projection",
+    "sb3_safety_layer.wrapper",
+)
 
 
 @pytest.mark.parametrize("name", MODULES)

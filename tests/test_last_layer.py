@@ -9,13 +9,15 @@ import torch as th
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
+from sb3_contrib import TQC
 from stable_baselines3 import DDPG, SAC, TD3
 
 import sb3_safety_layer  # noqa: F401  (registers the envs)
 from sb3_safety_layer import SafetyLayer, SafetyLayerWrapper, SafetySignalModel
 from sb3_safety_layer.active_set import solve_batch
 from sb3_safety_layer.buffers import ExecutedActionReplayBuffer
-from sb3_safety_layer.last_layer import ConstraintObservationWrapper, LastLayerCallback, SafetyCorrection
+from sb3_safety_layer.contrib import SafeTQCActor, SafeTQCPolicy
+from sb3_safety_layer.last_layer import PENALTY_SCALES, ConstraintObservationWrapper, LastLayerCallback, SafetyCorrection
 from sb3_safety_layer.policies import SafeActor, SafePaperDDPGPolicy, SafeSACActor, SafeSACPolicy, SafeTD3Policy
 from sb3_safety_layer.projection import dalal_correction, qp_correction
 from sb3_safety_layer.training import algo_kwargs
@@ -139,6 +141,31 @@ def test_the_penalty_reaches_a_saturated_tanh():
     assert correction.last_penalty == pytest.approx(float(excess.detach().norm(dim=1).mean()))
 
 
+def test_the_critic_scaled_penalty_pulls_as_hard_as_the_critic():
+    correction = _correction(penalty=0.5)
+    obs, actions = _inputs(correction)
+    leaf = th.atanh(actions).requires_grad_(True)
+    weights = th.linspace(1.0, 9.0, len(obs), dtype=th.float64)[:, None]  # the critic's pull, varying per sample
+
+    def gradient(with_penalty: bool) -> th.Tensor:
+        pre_squash = leaf * 1.0  # a fresh tensor: each forward pass hooks its own, as in training
+        executed = correction(obs, th.tanh(pre_squash), pre_squash if with_penalty else None)
+        return th.autograd.grad(-(weights * executed).sum(dim=1).mean(), leaf)[0]
+
+    critic_only = gradient(False)
+    pulls = {}
+    for scale in PENALTY_SCALES:
+        correction.penalty_scale = scale
+        pulls[scale] = (gradient(True) - critic_only, correction.last_scale, correction.last_penalty)
+    critic_norm = float((weights * th.ones(1, 3, dtype=th.float64)).norm(dim=1).mean())  # mean ‖∂Q/∂a‖
+    assert pulls["constant"][1] == 1.0 and pulls["critic"][1] == pytest.approx(critic_norm)
+    assert pulls["constant"][0].abs().sum() > 0
+    th.testing.assert_close(pulls["critic"][0], critic_norm * pulls["constant"][0])
+    assert pulls["critic"][2] == pytest.approx(critic_norm * pulls["constant"][2])
+    with pytest.raises(ValueError, match="penalty_scale"):
+        SafetyCorrection(penalty_scale="reward")
+
+
 def test_constraint_observation_appends_the_constraint_values():
     env = ConstraintObservationWrapper(gym.make("Ball1D-v0"))
     obs, info = env.reset(seed=0)
@@ -165,11 +192,12 @@ def ball_model(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return path
 
 
-@pytest.mark.parametrize("algo", [DDPG, TD3, SAC])
+@pytest.mark.parametrize("algo", [DDPG, TD3, SAC, TQC])
 def test_the_last_layer_agent_executes_safe_actions_and_saves(algo: type, ball_model: Path, tmp_path: Path):
     model = SafetySignalModel.load(ball_model)
     env = _safe_env(model)
-    policy = SafeSACPolicy if algo is SAC else SafeTD3Policy
+    policy = {SAC: SafeSACPolicy, TQC: SafeTQCPolicy}.get(algo, SafeTD3Policy)
+    actor = {SAC: SafeSACActor, TQC: SafeTQCActor}.get(algo, SafeActor)
     agent = algo(
         policy,
         env,
@@ -179,7 +207,7 @@ def test_the_last_layer_agent_executes_safe_actions_and_saves(algo: type, ball_m
         train_freq=10,
         seed=0,
     )
-    assert isinstance(agent.actor, SafeSACActor if algo is SAC else SafeActor)
+    assert isinstance(agent.actor, actor)
     agent.learn(120)
     # the buffer holds the executed actions: they satisfy the layer's linearised constraints
     obs = agent.replay_buffer.observations[:120, 0]
