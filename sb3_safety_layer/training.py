@@ -21,6 +21,7 @@ from threadpoolctl import threadpool_limits
 
 from sb3_safety_layer.buffers import ExecutedActionReplayBuffer
 from sb3_safety_layer.callbacks import EvaluationEpisodeCallback, SafetyMetricsCallback, TrajectoryRecorder
+from sb3_safety_layer.constraints import make_constrained_env
 from sb3_safety_layer.info_keys import MONITOR_INFO_KEYWORDS
 from sb3_safety_layer.last_layer import ConstraintObservationWrapper, LastLayerCallback
 from sb3_safety_layer.model import SafetySignalModel
@@ -52,6 +53,7 @@ def make_env(
     correction_penalty: float = 0.0,
     constraint_observation: bool = False,
     append_monitor: bool = False,
+    constraint_fn: str | None = None,
 ) -> gym.Env:
     """
     The env of one method: ``Monitor`` (true reward and cost columns) inside, then reward shaping or the layer (and a
@@ -66,10 +68,12 @@ def make_env(
     :param constraint_observation: append ``c(s)`` to the observation (:class:`ConstraintObservationWrapper`), for
         a policy whose actor ends in the layer
     :param append_monitor: append to ``monitor_file`` (a resumed run) instead of writing it anew
+    :param constraint_fn: for an env without constraint info, the dotted path ``"module:function"`` of its
+        ``constraint_fn(obs, info)`` (:func:`~sb3_safety_layer.constraints.make_constrained_env`), or None
     :return: the env
     """
     env: gym.Env = Monitor(
-        gym.make(env_id),
+        make_constrained_env(env_id, constraint_fn),
         None if monitor_file is None else str(monitor_file),
         info_keywords=MONITOR_INFO_KEYWORDS,
         override_existing=not append_monitor,
@@ -284,6 +288,7 @@ def train_agent(
     correction_penalty: float = 0.0,
     eval_episodes: bool = False,
     checkpoint_every: int | None = None,
+    constraint_fn: str | None = None,
 ) -> TrainingSummary:
     """
     Train one agent; write ``monitor.csv`` and TensorBoard logs (``tb/``) into ``out``.
@@ -317,6 +322,8 @@ def train_agent(
         the callbacks; ``monitor.csv`` and ``evaluation.csv`` cut back to the rows it covers). A resumed run's random
         streams are reseeded with ``seed`` plus the episodes done, so it is not the uninterrupted run step for step.
         The checkpoint is deleted when training ends. None: no checkpoints
+    :param constraint_fn: for an env without constraint info, the dotted path ``"module:function"`` of its
+        ``constraint_fn(obs, info)``, or None
     :return: the summary
     """
     if algo not in ALGOS:
@@ -338,6 +345,7 @@ def train_agent(
         shaping=shaping,
         correction_penalty=correction_penalty,
         constraint_observation=observes_constraints,
+        constraint_fn=constraint_fn,
     )
     checkpoint = out / CHECKPOINT_FOLDER
     resumed = checkpoint_every is not None and (checkpoint / "checkpoint.json").is_file()

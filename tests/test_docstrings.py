@@ -8,6 +8,7 @@ import pytest
 MODULES = (
     "sb3_safety_layer.active_set",
     "sb3_safety_layer.last_layer",
+    "sb3_safety_layer.pretraining",
     "sb3_safety_layer.projection",
     "sb3_safety_layer.wrapper",
 )
