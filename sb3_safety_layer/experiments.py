@@ -40,7 +40,7 @@ from sb3_safety_layer.results import (
     save_figure,
     violating_episodes,
 )
-from sb3_safety_layer.training import DEFAULT_ACTOR_PENALTY, train_agent
+from sb3_safety_layer.training import CHECKPOINT_FOLDER, DEFAULT_ACTOR_PENALTY, train_agent
 
 
 class Method(NamedTuple):
@@ -127,7 +127,7 @@ def run_one(run: Run) -> Path:
     Train one run (pre-training its own seeded safety-signal model when the method needs one) in
     ``<folder>.partial``, then rename that to the run's folder: a run is in its folder only when it is complete.
     A ``.partial`` folder of the same settings is resumed from its last checkpoint (every
-    :data:`CHECKPOINT_EVERY` episodes); one of other settings is started again.
+    :data:`CHECKPOINT_EVERY` episodes); one of other settings, or without a checkpoint, is started again.
 
     :param run: the run
     :return: its ``monitor.csv``
@@ -135,7 +135,8 @@ def run_one(run: Run) -> Path:
     method = METHODS[run.method]
     partial = run.folder.with_name(run.folder.name + PARTIAL_SUFFIX)
     settings = partial / "run.json"
-    if not (settings.is_file() and json.loads(settings.read_text()) == run.settings):
+    checkpoint = partial / CHECKPOINT_FOLDER / "checkpoint.json"
+    if not (settings.is_file() and json.loads(settings.read_text()) == run.settings and checkpoint.is_file()):
         shutil.rmtree(partial, ignore_errors=True)
         partial.mkdir(parents=True)
         settings.write_text(json.dumps(run.settings, indent=1) + "\n")
