@@ -146,7 +146,8 @@ class SafetyCorrection:
         """
         :param obs: observations with the constraint values appended (B, obs_dim + K), float64
         :return: the linearised rows in the scaled action space: offsets ``c + h + margin + g·mid`` (B, H * K) and
-            gradients ``g·half`` (B, H * K, d)
+            gradients ``g·half`` (B, H * K, d), float64 from the model's float32 pass (its errors, ~1e-7, are below
+            those of the float32 observations the replay buffer stores)
         """
         if self.layer is None:
             raise RuntimeError("the correction has no safety layer yet: bind() one (LastLayerCallback does at training start)")
@@ -156,7 +157,8 @@ class SafetyCorrection:
                 f"(ConstraintObservationWrapper), got {obs.shape[1]}"
             )
         model = self.layer.model
-        g, h = model.predict(obs[:, : self.obs_dim])
+        g32, h = model.predict(obs[:, : self.obs_dim], dtype=np.float32)  # half the time of float64 on a batch
+        g = g32.astype(np.float64)
         offset = model.tile(obs[:, self.obs_dim :]) + self.layer.margin
         if model.drift:
             offset = offset + h

@@ -101,7 +101,7 @@ class SafetySignalModel(nn.Module):
         self.register_buffer("delta_scale", th.ones(self.num_outputs))
         self.margin = np.zeros(self.num_outputs)
         self.margin_level: float | None = None
-        self._numpy_params: list[np.ndarray] | None = None
+        self._numpy_params: dict[str, list[np.ndarray]] = {}
         self.reset_parameters()
         self.register_load_state_dict_post_hook(lambda module, _: module.invalidate_cache())
 
@@ -111,7 +111,7 @@ class SafetySignalModel(nn.Module):
             bound = 1.0 / math.sqrt(weight.shape[1])
             nn.init.uniform_(weight, -bound, bound)
             nn.init.uniform_(bias, -bound, bound)
-        self._numpy_params = None
+        self._numpy_params = {}
 
     def forward(self, obs: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
         """
@@ -140,19 +140,21 @@ class SafetySignalModel(nn.Module):
         g, h = self(obs)
         return h + th.einsum("bkd,bd->bk", g, actions.reshape(-1, self.action_dim))
 
-    def predict(self, observation: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def predict(self, observation: np.ndarray, dtype: type[np.floating] = np.float64) -> tuple[np.ndarray, np.ndarray]:
         """
-        The fast numpy path that the wrapper calls every step (no torch dispatch; float64, with the input
-        standardisation and the output scale folded into the first and last layers).
+        The fast numpy path that the wrapper calls every step (no torch dispatch, with the input standardisation and
+        the output scale folded into the first and last layers).
 
         :param observation: one observation (obs_dim,) or a batch (B, obs_dim)
-        :return: ``g`` of shape (H * K, |A|) or (B, H * K, |A|) and ``h`` of shape (H * K,) or (B, H * K), float64
+        :param dtype: the precision of the pass: float64 (the layer's), or float32 (about half the time on a large
+            batch, errors ~1e-7: the last layer's training batches)
+        :return: ``g`` of shape (H * K, |A|) or (B, H * K, |A|) and ``h`` of shape (H * K,) or (B, H * K), of ``dtype``
         """
-        obs = np.asarray(observation, dtype=np.float64)
+        obs = np.asarray(observation, dtype=dtype)
         single = obs.ndim <= 1
         if (obs.size if single else obs.shape[-1]) != self.obs_dim:
             raise ValueError(f"expected observations of size {self.obs_dim}, got shape {obs.shape}")
-        layers = self._numpy_params or self._numpy_parameters()
+        layers = self._numpy_params.get(obs.dtype.name) or self._numpy_parameters(obs.dtype)
         x = (obs.reshape(1, -1) if single else obs.reshape(-1, self.obs_dim)) @ layers[0]  # all first layers at once
         x += layers[1]
         x = x.reshape(len(x), self.num_outputs, -1).transpose(1, 0, 2)  # (H * K, B, hidden): one product per network
@@ -162,7 +164,7 @@ class SafetySignalModel(nn.Module):
             x += layers[i + 1]
         out = x[:, 0] if single else x.transpose(1, 0, 2)
         g = out[..., : self.action_dim]
-        return g, (out[..., self.action_dim] if self.drift else np.zeros(out.shape[:-1]))
+        return g, (out[..., self.action_dim] if self.drift else np.zeros(out.shape[:-1], dtype=obs.dtype))
 
     def tile(self, constraints: np.ndarray) -> np.ndarray:
         """
@@ -174,13 +176,14 @@ class SafetySignalModel(nn.Module):
     def _numpy_activation(self, x: np.ndarray) -> np.ndarray:
         return self.activation_fn(th.from_numpy(x)).numpy()
 
-    def _numpy_parameters(self) -> list[np.ndarray]:
+    def _numpy_parameters(self, dtype: np.dtype) -> list[np.ndarray]:
         """
-        :return: the float64 weights and biases of each layer, the standardisation folded into the first layer
+        :param dtype: their precision
+        :return: the weights and biases of each layer, the standardisation folded into the first layer
             (``W / std``, ``b - (mean / std) W``) and the output scale into the last, the first layer of the H * K
             networks concatenated; cached until the weights change
         """
-        if self._numpy_params is None:
+        if dtype.name not in self._numpy_params:
             with th.no_grad():
                 params = [t.detach().cpu().double() for pair in zip(self.weights, self.biases, strict=True) for t in pair]
                 inv_std = 1.0 / self.obs_std.double()
@@ -191,15 +194,15 @@ class SafetySignalModel(nn.Module):
                 # the first layers of all networks side by side: (in, H * K * out) and (H * K * out,)
                 params[0] = params[0].permute(1, 0, 2).reshape(self.obs_dim, -1)
                 params[1] = params[1].reshape(-1)
-                self._numpy_params = [t.numpy().copy() for t in params]
-        return self._numpy_params
+                self._numpy_params[dtype.name] = [t.numpy().astype(dtype) for t in params]
+        return self._numpy_params[dtype.name]
 
     def invalidate_cache(self) -> None:
-        """Forget the numpy copy of the weights; call it after changing the weights by hand."""
-        self._numpy_params = None
+        """Forget the numpy copies of the weights; call it after changing the weights by hand."""
+        self._numpy_params = {}
 
     def train(self, mode: bool = True) -> SafetySignalModel:
-        self._numpy_params = None
+        self._numpy_params = {}
         return super().train(mode)
 
     def check_compatible(self, env: gym.Env | VecEnv) -> None:

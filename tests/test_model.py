@@ -95,6 +95,10 @@ def test_numpy_fast_path_equals_torch_for_any_architecture(
     g_one, h_one = model.predict(obs[3])
     np.testing.assert_allclose(g_one, g_np[3], rtol=1e-12)
     np.testing.assert_allclose(h_one, h_np[3], rtol=1e-12)
+    g32, h32 = model.predict(obs, dtype=np.float32)  # the last layer's training batches
+    assert g32.dtype == h32.dtype == np.float32
+    np.testing.assert_allclose(g32, g_np, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(h32, h_np, rtol=1e-5, atol=1e-6)
 
 
 def test_numpy_fast_path_equals_torch(ball3d):
