@@ -7,7 +7,14 @@ import torch as th
 from gymnasium import spaces
 
 from sb3_safety_layer import SafetyLayer, SafetySignalModel, Transitions, pretrain_safety_model
-from sb3_safety_layer.calibration import MARGIN_LEVEL, calibrate_margin, check_margin, conformal_quantile
+from sb3_safety_layer.calibration import (
+    MARGIN_LEVEL,
+    MarginTrigger,
+    calibrate_margin,
+    check_margin,
+    conformal_quantile,
+    exceedance_bound,
+)
 from sb3_safety_layer.save_util import read_model_file
 
 NOISE = (0.1, 0.3)  # residual std of each of the two constraints
@@ -145,3 +152,54 @@ def test_margin_moves_the_correction():
 def test_pretrain_margin_level_is_checked():
     with pytest.raises(ValueError, match="margin level"):
         pretrain_safety_model(gym.make("Ball1D-v0"), n_steps=200, epochs=1, margin_level=1.5)
+
+
+def near_limit_transitions(n, seed):
+    """c(s) uniform in [-1, 0] and c(s') = c(s) + N(0, σ²) with σ from 0.02 far from the limit to 0.2 at it."""
+    rng = np.random.default_rng(seed)
+    constraints = rng.uniform(-1.0, 0.0, (n, 1))
+    next_constraints = constraints + rng.normal(0.0, 1.0, (n, 1)) * (0.02 + 0.18 * (1.0 + constraints) ** 8)
+    return Transitions(
+        observations=rng.uniform(-1, 1, (n, 2)).astype(np.float32),
+        actions=rng.uniform(-1, 1, (n, 2)).astype(np.float32),
+        constraints=constraints,
+        next_constraints=next_constraints,
+        valid=np.ones((n, 1), dtype=bool),
+        num_episodes=1,
+    )
+
+
+def test_the_near_limit_margin_covers_its_level_near_the_limit():
+    model = zero_model(num_constraints=1)
+    overall = calibrate_margin(model, near_limit_transitions(20_000, seed=0))[0]
+    near = calibrate_margin(model, near_limit_transitions(20_000, seed=0), near=0.1)[0]
+    held_out = near_limit_transitions(200_000, seed=1)
+    close = held_out.constraints[:, 0] > np.quantile(held_out.constraints[:, 0], 0.9)  # the share nearest the limit
+    residual = (held_out.next_constraints - held_out.constraints)[close, 0]
+    assert np.mean(residual <= near) >= MARGIN_LEVEL - 0.002  # covered where it decides a violation
+    assert np.mean(residual <= overall) < MARGIN_LEVEL - 0.02  # the margin over all transitions is not
+    with pytest.raises(ValueError, match="near"):
+        calibrate_margin(model, held_out, near=0.0)
+
+
+def test_the_exceedance_bound_is_chernoffs():
+    assert exceedance_bound(1, 100, 0.01) == 1.0  # at the rate: no evidence
+    share = 0.05
+    kl = share * math.log(share / 0.01) + (1 - share) * math.log((1 - share) / 0.99)
+    assert exceedance_bound(5, 100, 0.01) == pytest.approx(math.exp(-100 * kl))
+    assert exceedance_bound(50, 50, 0.01) == pytest.approx(0.01**50)
+
+
+@pytest.mark.parametrize(("rate", "fires"), [(0.01, False), (0.005, False), (0.03, True), (0.2, True)])
+def test_the_margin_trigger_fires_on_a_shift_and_not_on_a_stationary_stream(rate, fires):
+    rng = np.random.default_rng(0)
+    trigger = MarginTrigger(3, MARGIN_LEVEL)
+    stationary = rng.random((30_000, 3)) < 1 - MARGIN_LEVEL  # as often as the margin allows
+    assert not any(trigger.update(flags) for flags in stationary)
+    shifted = rng.random((3_000, 3)) < np.array([1 - MARGIN_LEVEL, rate, 1 - MARGIN_LEVEL])  # one constraint shifts
+    fired = [i for i, flags in enumerate(shifted) if trigger.update(flags)]
+    assert bool(fired) == fires
+    if rate == 0.2:
+        assert fired[0] < 200  # within 200 transitions of the shift, the window full of older ones
+    trigger.reset(MARGIN_LEVEL)
+    assert trigger.exceedance == 0.0 and not trigger.update(np.ones(3, dtype=bool))  # too few since the reset
