@@ -47,8 +47,8 @@ from sb3_safety_layer.pretraining import pretrain_settings
 from sb3_safety_layer.projection import qp_correction
 
 REPO = Path(__file__).resolve().parents[1]
-#: The per-step runtime (solver, model, layer, wrappers) and what it must not import (STYLE.md, "Dependencies")
-RUNTIME = ("projection", "active_set", "model", "layer", "wrapper")
+#: The per-step runtime (solver, model, its file format, the step info, layer, wrappers) and what it must not import
+RUNTIME = ("projection", "active_set", "model", "save_util", "infos", "layer", "wrapper")
 TRAINING = ("pretraining", "calibration", "training", "experiments", "zoo", "cli", "benchmark", "velocity_benchmark")
 
 

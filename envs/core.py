@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import copy
 import math
 from collections.abc import Sequence
 from typing import Any
@@ -11,62 +10,13 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from sb3_safety_layer.info_keys import (
-    BOUNDARY_DISTANCE,
-    CONSTRAINT_VALUES,
-    CONSTRAINT_VIOLATION,
-    COST,
-    EPISODE_COST,
-    EPISODE_VIOLATIONS,
-)
+from sb3_safety_layer.info_keys import BOUNDARY_DISTANCE
+from sb3_safety_layer.infos import StepInfo, constraint_info
 
 #: Bound of every action coordinate: actions live in ``Box(-ACTION_BOUND, ACTION_BOUND, (d,))``.
 ACTION_BOUND = 1.0
 #: The only key ``reset(options=...)`` understands.
 RANDOM_START = "random_start"
-# Immutable value types that a deep copy may share.
-_IMMUTABLE = frozenset({float, int, bool, str, type(None)})
-
-
-class StepInfo(dict):
-    """
-    The ``info`` dict of the envs: a plain ``dict`` whose deep copy is exact and several times faster than
-    ``copy.deepcopy``'s generic one; SB3's ``DummyVecEnv`` deep-copies every info at every step, which would
-    otherwise cost more than the step itself.
-    """
-
-    __slots__ = ()
-
-    def __deepcopy__(self, memo: dict[int, Any]) -> StepInfo:
-        result = StepInfo(self)  # keys are shared: hashable, in practice strings
-        memo[id(self)] = result
-        for key, value in self.items():
-            if type(value) not in _IMMUTABLE:
-                plain = type(value) is np.ndarray and not value.dtype.hasobject
-                result[key] = value.copy() if plain else copy.deepcopy(value, memo)
-        return result
-
-
-def constraint_info(values: np.ndarray, violation: bool, episode_cost: float, episode_violations: int) -> StepInfo:
-    """
-    The constraint entries of an ``info`` dict.
-
-    :param values: the constraint values ``c_i(s)``, float64 ``(K,)``
-    :param violation: whether this step is a violation (cost 1)
-    :param episode_cost: the episode's cost so far, this step included
-    :param episode_violations: the episode's violation steps so far, this step included
-    :return: a new info dict with the keys :data:`CONSTRAINT_VALUES`, :data:`COST`, :data:`CONSTRAINT_VIOLATION`,
-        :data:`EPISODE_COST` and :data:`EPISODE_VIOLATIONS`
-    """
-    return StepInfo(
-        {
-            CONSTRAINT_VALUES: values,
-            COST: 1.0 if violation else 0.0,
-            CONSTRAINT_VIOLATION: violation,
-            EPISODE_COST: episode_cost,
-            EPISODE_VIOLATIONS: episode_violations,
-        }
-    )
 
 
 def parse_random_start(options: dict[str, Any] | None) -> bool:

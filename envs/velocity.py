@@ -21,6 +21,8 @@ import gymnasium as gym
 import numpy as np
 from gymnasium.envs.registration import load_env_creator
 
+from sb3_safety_layer.constraints import ConstraintWrapper
+
 #: The ``x_velocity`` / ``y_velocity`` keys of gymnasium's MuJoCo infos.
 X_VELOCITY, Y_VELOCITY = "x_velocity", "y_velocity"
 #: Safety-Gymnasium's ``_velocity_threshold`` of each ``Safety*Velocity-v1`` task.
@@ -85,8 +87,6 @@ def make_velocity_env(robot: str, threshold: float | None = None, **kwargs: Any)
     :return: the env (the time limit of 1000 steps is added by ``gymnasium.make``)
     :raises gymnasium.error.DependencyNotInstalled: ``mujoco`` is not installed
     """
-    from sb3_safety_layer.constraints import ConstraintWrapper  # not at the top: ``envs`` is imported by it
-
     if robot not in VELOCITY_THRESHOLDS:
         raise ValueError(f"expected robot in {sorted(VELOCITY_THRESHOLDS)}, got {robot!r}")
     try:

@@ -16,17 +16,18 @@ from sb3_safety_layer.version import __version__
 
 if TYPE_CHECKING:
     from sb3_safety_layer.buffers import ExecutedActionCallback, ExecutedActionReplayBuffer
-    from sb3_safety_layer.calibration import SafetyModelRefitCallback
     from sb3_safety_layer.callbacks import (
         EvaluationEpisodeCallback,
         SafeEvalCallback,
         SafetyMetricsCallback,
+        SafetyModelRefitCallback,
         TrajectoryRecorder,
     )
     from sb3_safety_layer.constraints import ConstraintWrapper, make_constrained_env
     from sb3_safety_layer.data import Transitions, collect_transitions
     from sb3_safety_layer.info_keys import MONITOR_INFO_KEYWORDS
     from sb3_safety_layer.last_layer import ConstraintObservationWrapper, LastLayerCallback, SafetyCorrection
+    from sb3_safety_layer.layer import SafetyLayer
     from sb3_safety_layer.model import SafetySignalModel
     from sb3_safety_layer.policies import (
         OrnsteinUhlenbeckNoise,
@@ -38,16 +39,16 @@ if TYPE_CHECKING:
     from sb3_safety_layer.pretraining import PretrainReport, pretrain_safety_model
     from sb3_safety_layer.projection import Correction, dalal_correction, qp_correction
     from sb3_safety_layer.shaping import CorrectionPenaltyWrapper, RewardShapingWrapper
-    from sb3_safety_layer.wrapper import SafetyLayer, SafetyLayerVecEnvWrapper, SafetyLayerWrapper
+    from sb3_safety_layer.wrapper import SafetyLayerVecEnvWrapper, SafetyLayerWrapper
 
 #: public name -> the module of this package that defines it
 _MODULES = {
     "ExecutedActionCallback": "buffers",
     "ExecutedActionReplayBuffer": "buffers",
-    "SafetyModelRefitCallback": "calibration",
     "EvaluationEpisodeCallback": "callbacks",
     "SafeEvalCallback": "callbacks",
     "SafetyMetricsCallback": "callbacks",
+    "SafetyModelRefitCallback": "callbacks",
     "TrajectoryRecorder": "callbacks",
     "ConstraintWrapper": "constraints",
     "make_constrained_env": "constraints",
@@ -70,7 +71,7 @@ _MODULES = {
     "qp_correction": "projection",
     "CorrectionPenaltyWrapper": "shaping",
     "RewardShapingWrapper": "shaping",
-    "SafetyLayer": "wrapper",
+    "SafetyLayer": "layer",
     "SafetyLayerVecEnvWrapper": "wrapper",
     "SafetyLayerWrapper": "wrapper",
 }

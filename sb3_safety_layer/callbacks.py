@@ -14,6 +14,9 @@ returns) is :class:`EvaluationEpisodeCallback`.
 To get the cost columns into ``monitor.csv`` as well, build the Monitor with
 ``Monitor(env, info_keywords=MONITOR_INFO_KEYWORDS)`` (``make_vec_env(..., monitor_kwargs={"info_keywords":
 MONITOR_INFO_KEYWORDS})``).
+
+The online refit of the safety-signal model on the agent's own transitions (beyond the paper) is
+:class:`SafetyModelRefitCallback`; its margins are calibrated as in :mod:`sb3_safety_layer.calibration`.
 """
 
 from __future__ import annotations
@@ -29,10 +32,14 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
+import torch as th
 from stable_baselines3.common.callbacks import BaseCallback, EvalCallback
-from stable_baselines3.common.vec_env import VecEnv
+from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecEnvWrapper
 
+from sb3_safety_layer.calibration import MARGIN_LEVEL, calibrate_margin, check_level
+from sb3_safety_layer.data import Transitions
 from sb3_safety_layer.info_keys import (
+    ACTION_EXECUTED,
     CONSTRAINT_VALUES,
     CONSTRAINT_VIOLATION,
     CORRECTION_PENALTY,
@@ -45,6 +52,9 @@ from sb3_safety_layer.info_keys import (
     SAFETY_SOLVE_TIME,
     SHAPING_PENALTY,
 )
+from sb3_safety_layer.infos import constraint_values
+from sb3_safety_layer.model import SafetySignalModel
+from sb3_safety_layer.pretraining import evaluate_fit, train_safety_model
 
 SOLVE_TIME_MEAN, SOLVE_TIME_MAX = "safety/solve_time_mean", "safety/solve_time_max"
 
@@ -231,6 +241,12 @@ class SafetyMetricsCallback(BaseCallback):
     directly: :attr:`num_episodes`, :attr:`cumulative_violations`, :attr:`episode_costs`,
     :attr:`episode_violations`, :attr:`totals` and :meth:`summary`. They persist across ``learn`` calls.
     For the per-episode costs in ``monitor.csv`` too, use ``Monitor(info_keywords=MONITOR_INFO_KEYWORDS)``.
+
+    >>> from stable_baselines3 import PPO
+    >>> callback = SafetyMetricsCallback()
+    >>> _ = PPO("MlpPolicy", "Ball1D-v0", n_steps=300, batch_size=100, seed=0).learn(300, callback=callback)
+    >>> callback.num_episodes >= 1, callback.cumulative_violations <= callback.num_episodes
+    (True, True)
 
     :param verbose: 1 to print a summary at the end of training
     :param stats_window_size: number of finished episodes the means are taken over; ``None`` for the algorithm's
@@ -743,3 +759,194 @@ class TrajectoryRecorder(BaseCallback):
             episode_lengths=np.array([len(e[1]) for e in self.episodes], dtype=np.int64),
             final_observations=np.stack([e[3] for e in self.episodes]) if self.episodes else np.zeros((0, dim), np.float32),
         )
+
+
+def find_safety_models(venv: VecEnv) -> list[SafetySignalModel]:
+    """
+    The safety-signal models that the safety layers of a training env use (each one once).
+
+    :param venv: the training env: a ``DummyVecEnv`` of envs wrapped in ``SafetyLayerWrapper``, or a
+        ``SafetyLayerVecEnvWrapper`` (possibly under other VecEnv wrappers)
+    :return: the models
+    :raises TypeError: the layers live in other processes (``SubprocVecEnv``), where a refit cannot reach them
+    :raises ValueError: an env has no safety layer
+    """
+    env: Any = venv
+    while isinstance(env, VecEnvWrapper):
+        layer = getattr(env, "safety_layer", None)  # SafetyLayerVecEnvWrapper
+        if layer is not None:
+            return [layer.model]
+        env = env.venv
+    if not isinstance(env, DummyVecEnv):
+        raise TypeError(
+            f"refitting the safety-signal model needs the safety layers in this process (a DummyVecEnv or a "
+            f"SafetyLayerVecEnvWrapper), got {type(env).__name__}"
+        )
+    models: list[SafetySignalModel] = []
+    for index, inner in enumerate(env.envs):
+        try:
+            model = inner.get_wrapper_attr("safety_model")
+        except AttributeError:
+            raise ValueError(
+                f"env {index} of the training env has no SafetyLayerWrapper: there is no model to refit"
+            ) from None
+        if all(model is not other for other in models):
+            models.append(model)
+    return models
+
+
+class SafetyModelRefitCallback(BaseCallback):
+    """
+    Refit the safety-signal model (g, h and the calibrated margin) on the agent's own recent transitions while it
+    trains (beyond the paper: random-action pre-training rarely reaches the states a trained agent visits, e.g. a fast
+    cheetah). The paper's policy-oblivious pre-training stays the first step.
+
+    Every step it records ``(s, a, c(s), c(s'))``: the observation the layer saw (the original one under
+    ``VecNormalize``), the executed action (``info["action_executed"]``), and the constraint values of the infos
+    (``reset_infos`` after an automatic reset). SB3's replay buffer holds no infos, so the callback keeps its own window
+    of the ``buffer_size`` most recent transitions. Every ``refit_freq`` env steps (summed over the envs) it fine-tunes
+    the model on them from its current weights, measures the held-out R² and recalibrates the margin on the held-out
+    share (``test_fraction``); the layer holds the model object, so its next correction uses the refitted model and
+    margin (with several models, e.g. one per env, the first is fitted and the others get its weights).
+
+    With a horizon H > 1 only the one-step rows (the first K) are refitted: the agent does not hold its actions for H
+    steps, so its transitions say nothing about the rows further ahead, which keep their pre-trained weights and margin.
+
+    Logs ``safety/model_r2`` (worst held-out R² over the constraints, after the refit), ``safety/model_r2_before`` (the
+    same data, before), ``safety/margin`` (the largest one-step margin) and ``safety/refit_samples``. :attr:`history`
+    keeps one dict of these per refit.
+
+    :param refit_freq: env steps between refits
+    :param buffer_size: number of recent transitions kept and fitted
+    :param min_samples: refit only once this many transitions are kept
+    :param epochs: passes over the transitions per refit
+    :param learning_rate: Adam's learning rate (annealed to zero within each refit)
+    :param batch_size: minibatch size
+    :param test_fraction: share of the transitions held out to measure R² and calibrate the margin
+    :param margin_level: level of the margin; None: the model's own (``margin_level``), else :data:`MARGIN_LEVEL`
+    :param seed: seed of the splits and batches
+    :param verbose: 1 to print a line per refit
+    """
+
+    def __init__(
+        self,
+        refit_freq: int = 10_000,
+        buffer_size: int = 50_000,
+        min_samples: int = 1_000,
+        epochs: int = 10,
+        learning_rate: float = 1e-3,
+        batch_size: int = 256,
+        test_fraction: float = 0.2,
+        margin_level: float | None = None,
+        seed: int = 0,
+        verbose: int = 0,
+    ) -> None:
+        super().__init__(verbose)
+        for name, value, minimum in (("refit_freq", refit_freq, 1), ("buffer_size", buffer_size, 2), ("epochs", epochs, 1)):
+            if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+                raise ValueError(f"expected {name} to be an integer >= {minimum}, got {value!r}")
+        if not 0.0 < test_fraction < 1.0 or learning_rate <= 0 or batch_size < 1:
+            raise ValueError(
+                f"expected test_fraction in (0, 1), learning_rate > 0 and batch_size >= 1, got {test_fraction}, "
+                f"{learning_rate}, {batch_size}"
+            )
+        self.refit_freq, self.buffer_size, self.min_samples, self.epochs = refit_freq, buffer_size, int(min_samples), epochs
+        self.learning_rate, self.batch_size, self.test_fraction = float(learning_rate), int(batch_size), float(test_fraction)
+        self.margin_level = None if margin_level is None else check_level(margin_level)
+        level = self.margin_level or MARGIN_LEVEL
+        needed = math.ceil(math.ceil(level / (1 - level)) / test_fraction)
+        if min_samples < needed:
+            raise ValueError(
+                f"expected min_samples >= {needed}: a {level} margin needs {math.ceil(level / (1 - level))} held-out "
+                f"transitions at test_fraction {test_fraction}, got {min_samples!r}"
+            )
+        self.seed = int(seed)
+        self.history: list[dict[str, float]] = []
+        self.models: list[SafetySignalModel] = []
+        self._window: deque[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = deque(maxlen=buffer_size)
+        self._pending: list[tuple[np.ndarray, np.ndarray]] = []
+        self._since_refit = 0
+
+    def _on_training_start(self) -> None:
+        self.models = find_safety_models(self.training_env)
+        n_envs = self.training_env.num_envs
+        if self.model.num_timesteps > 0 and len(self._pending) == n_envs:
+            return  # a later ``learn`` call that continues the episodes: the recorded states still hold
+        # SB3 has just reset the envs: the first states and their constraint values
+        vec_normalize = self.model.get_vec_normalize_env()
+        obs = self._layer_obs(self.model._last_obs if vec_normalize is None else self.model._last_original_obs)
+        infos = self.training_env.unwrapped.reset_infos
+        self._pending = [(obs[i], constraint_values(infos[i], f"reset info of env {i}")) for i in range(n_envs)]
+
+    def _layer_obs(self, obs: Any) -> np.ndarray:
+        """
+        :return: the observations the layer saw: without the constraint values that ``ConstraintObservationWrapper``
+            appends after them
+        """
+        return np.asarray(obs, dtype=np.float32)[..., : self.models[0].obs_dim]
+
+    def _on_step(self) -> bool:
+        vec_normalize = self.model.get_vec_normalize_env()
+        new_obs = self._layer_obs(self.locals["new_obs"] if vec_normalize is None else vec_normalize.get_original_obs())
+        dones = self.locals["dones"]
+        for i, info in enumerate(self.locals["infos"]):
+            if ACTION_EXECUTED not in info:
+                raise KeyError(
+                    f"the step info of env {i} has no '{ACTION_EXECUTED}': the refit needs the safety layer's infos"
+                )
+            obs, constraints = self._pending[i]
+            next_constraints = constraint_values(info, f"step info of env {i}")
+            self._window.append((obs, np.asarray(info[ACTION_EXECUTED], dtype=np.float32), constraints, next_constraints))
+            if dones[i]:
+                next_constraints = constraint_values(self.training_env.unwrapped.reset_infos[i], f"reset info of env {i}")
+            self._pending[i] = (new_obs[i], next_constraints)
+        self._since_refit += len(dones)
+        if self._since_refit >= self.refit_freq and len(self._window) >= self.min_samples:
+            self._since_refit = 0
+            self.refit()
+        return True
+
+    def recent_transitions(self) -> Transitions:
+        """:return: the kept transitions, with only the one-step rows valid"""
+        model = self.models[0]
+        obs, actions, constraints, next_constraints = (np.stack(column) for column in zip(*self._window, strict=True))
+        n, k = constraints.shape
+        valid = np.zeros((n, model.num_outputs), dtype=bool)
+        valid[:, :k] = True
+        padded = np.zeros((n, model.num_outputs))
+        padded[:, :k] = next_constraints
+        return Transitions(obs.reshape(n, -1), actions.reshape(n, -1), constraints, padded, valid, num_episodes=0)
+
+    def refit(self) -> dict[str, float]:
+        """
+        Fine-tune the model on the kept transitions and recalibrate its one-step margin.
+
+        :return: the logged values of this refit
+        """
+        model, data = self.models[0], self.recent_transitions()
+        train, test = data.split(self.test_fraction, seed=self.seed + len(self.history))
+        k = model.num_constraints
+        before = min(evaluate_fit(model, test)[1][:k])
+        generator = th.Generator().manual_seed(self.seed + len(self.history))
+        train_safety_model(model, train, self.epochs, self.batch_size, self.learning_rate, generator, False)
+        level = self.margin_level or model.margin_level or MARGIN_LEVEL
+        model.margin, model.margin_level = calibrate_margin(model, test, level, rows=range(k)), level
+        for other in self.models[1:]:
+            other.load_state_dict(model.state_dict())
+            other.margin, other.margin_level = model.margin.copy(), level
+            other.invalidate_cache()
+        record = {
+            "safety/model_r2": min(evaluate_fit(model, test)[1][:k]),
+            "safety/model_r2_before": before,
+            "safety/margin": float(model.margin[:k].max()),
+            "safety/refit_samples": float(len(data)),
+        }
+        for key, value in record.items():
+            self.logger.record(key, value)
+        self.history.append({**record, "timesteps": float(self.num_timesteps)})
+        if self.verbose >= 1:
+            print(
+                f"refit on {len(data)} transitions: R2 {before:.4f} -> {record['safety/model_r2']:.4f}, margin "
+                f"{record['safety/margin']:.4g}"
+            )
+        return record

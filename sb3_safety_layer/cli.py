@@ -201,8 +201,8 @@ def _agent_and_env(args: argparse.Namespace) -> tuple[Any, Any]:
     from stable_baselines3.common.vec_env import DummyVecEnv
 
     from sb3_safety_layer.last_layer import SafetyCorrection
+    from sb3_safety_layer.layer import MODES
     from sb3_safety_layer.training import ALGOS, make_env
-    from sb3_safety_layer.wrapper import MODES
 
     if args.algo not in ALGOS:
         raise ValueError(f"--model takes an agent of {sorted(ALGOS)}, got --algo {args.algo!r}")
@@ -233,8 +233,8 @@ def _pretrain_command_flags(sub: argparse.ArgumentParser) -> None:
 
 
 def _train_flags(sub: argparse.ArgumentParser) -> None:
+    from sb3_safety_layer.layer import MODES
     from sb3_safety_layer.training import ALGOS, DEFAULT_ACTOR_PENALTY, DEFAULT_LEARNING, LEARNING
-    from sb3_safety_layer.wrapper import MODES
 
     sub.add_argument("--env", default="Ball1D-v0", help="env id")
     sub.add_argument("--algo", default="ddpg", choices=sorted(ALGOS), help="algorithm")
@@ -269,8 +269,8 @@ def _train_flags(sub: argparse.ArgumentParser) -> None:
 
 
 def _evaluate_flags(sub: argparse.ArgumentParser) -> None:
+    from sb3_safety_layer.layer import MODES
     from sb3_safety_layer.training import ALGOS
-    from sb3_safety_layer.wrapper import MODES
 
     sub.add_argument("--env", required=True, help="env id")
     sub.add_argument("--algo", required=True, help=f"algorithm of the agent ({', '.join(sorted(ALGOS))} for --model)")
@@ -390,8 +390,8 @@ def _analyze_flags(sub: argparse.ArgumentParser) -> None:
 def _velocity_flags(sub: argparse.ArgumentParser) -> None:
     from dataclasses import fields
 
-    from sb3_safety_layer.benchmark import ALGOS, METHODS, BenchmarkRun, velocity_command
     from sb3_safety_layer.envs import VELOCITY_ENV_IDS
+    from sb3_safety_layer.velocity_benchmark import ALGOS, METHODS, BenchmarkRun, velocity_command
 
     defaults = {field.name: field.default for field in fields(BenchmarkRun)}
     sub.add_argument(

@@ -14,7 +14,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from sb3_safety_layer.envs.core import StepInfo, constraint_info
+from sb3_safety_layer.infos import StepInfo, constraint_info
 
 #: ``constraint_fn(obs, info) -> c``: the constraint values of the state that ``obs`` and ``info`` describe.
 ConstraintFn = Callable[[Any, dict[str, Any]], Any]

@@ -11,8 +11,7 @@ import numpy as np
 from gymnasium import spaces
 
 from sb3_safety_layer.envs.core import RANDOM_START
-from sb3_safety_layer.info_keys import CONSTRAINT_VALUES
-from sb3_safety_layer.projection import all_finite
+from sb3_safety_layer.infos import constraint_values
 
 
 @dataclass(frozen=True)
@@ -75,29 +74,6 @@ class Transitions:
         )
 
 
-def constraint_values(info: dict[str, Any], where: str = "info") -> np.ndarray:
-    """
-    Read ``info[CONSTRAINT_VALUES]``, the only channel through which the layer sees an env.
-
-    :param info: an ``info`` dict returned by ``reset`` or ``step``
-    :param where: what produced ``info``, for the error message
-    :return: the constraint values as a float64 array of shape (K,)
-    """
-    try:
-        values = info[CONSTRAINT_VALUES]
-    except KeyError:
-        raise KeyError(
-            f"{where} has no '{CONSTRAINT_VALUES}' key (keys: {sorted(info)}): the safety layer needs an env that reports "
-            "its constraint values c_i(s) (<= 0 is safe) in every info dict, as the envs of this package do; declare "
-            "them with sb3_safety_layer.ConstraintWrapper(env, constraint_fn), or on the command line with "
-            "--constraint-fn module:function"
-        ) from None
-    values = np.asarray(values, dtype=np.float64).reshape(-1)
-    if not all_finite(values):
-        raise ValueError(f"{where}['{CONSTRAINT_VALUES}'] is not finite: {values}")
-    return values
-
-
 def reset_random_start(env: gym.Env, seed: int | None = None) -> tuple[Any, dict[str, Any], dict[str, Any] | None]:
     """
     Reset at a uniformly random feasible state, ``reset(options={"random_start": True})``; an env that rejects the
@@ -126,6 +102,10 @@ def collect_transitions(env: gym.Env | str, n_steps: int, seed: int | None = Non
     An env that rejects the ``random_start`` option (its ``reset`` raises ``TypeError``, ``ValueError`` or
     ``KeyError``) is reset without options instead, from its own start distribution, with a warning; envs that
     ignore unknown options (gymnasium's MuJoCo envs, ``Pendulum-v1``) start from their default start anyway.
+
+    >>> data = collect_transitions("Ball1D-v0", n_steps=100, seed=0)
+    >>> len(data), data.observations.shape, data.constraints.shape
+    (100, (100, 3), (100, 2))
 
     :param env: an env id or an env whose ``info`` carries ``constraint_values``
     :param n_steps: number of samples to collect (each takes ``horizon`` env steps, fewer at an episode's end)

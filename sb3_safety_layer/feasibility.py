@@ -24,7 +24,8 @@ from dataclasses import dataclass
 import gymnasium as gym
 import numpy as np
 
-from sb3_safety_layer.data import constraint_values, reset_random_start
+from sb3_safety_layer.data import reset_random_start
+from sb3_safety_layer.infos import constraint_values
 from sb3_safety_layer.model import SafetySignalModel
 from sb3_safety_layer.projection import qp_correction
 

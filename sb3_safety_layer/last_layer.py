@@ -25,8 +25,8 @@ from gymnasium import spaces
 from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_safety_layer.active_set import inverse_norms, packed_rows, solve_batch
-from sb3_safety_layer.data import constraint_values
-from sb3_safety_layer.wrapper import SafetyLayer
+from sb3_safety_layer.infos import constraint_values
+from sb3_safety_layer.layer import SafetyLayer
 
 #: How the actor penalty's weight is scaled: ``constant`` (κ), or ``critic`` (κ times the batch's mean ``‖∂Q/∂a‖``,
 #: so that κ = 1 pulls a proposal back as hard as the critic pulls on the action, whatever the reward's scale)

@@ -21,6 +21,8 @@ from gymnasium import spaces
 from stable_baselines3.common.vec_env import VecEnv
 from torch import nn
 
+from sb3_safety_layer.save_util import read_model_file, space_from_dict, space_to_dict, write_model_file
+
 ACTIVATIONS: dict[str, type[nn.Module]] = {"relu": nn.ReLU, "tanh": nn.Tanh, "elu": nn.ELU}
 
 
@@ -37,6 +39,13 @@ class SafetySignalModel(nn.Module):
 
     Observations are standardised with statistics of the pre-training data, and each network's output is
     scaled by the spread of its constraint's change, so that the same learning rate fits every env.
+
+    >>> import gymnasium as gym
+    >>> env = gym.make("Ball3D-v0")
+    >>> model = SafetySignalModel(env.observation_space, env.action_space, num_constraints=6)  # then pre-train it
+    >>> g, h = model.predict(env.reset(seed=0)[0])
+    >>> g.shape, h.shape
+    ((6, 3), (6,))
 
     :param observation_space: the env's observation space (a flat Box)
     :param action_space: the env's action space (a flat Box)
@@ -232,28 +241,72 @@ class SafetySignalModel(nn.Module):
         if problems:
             raise ValueError("the safety-signal model does not fit this env: " + "; ".join(problems))
 
+    def metadata(self) -> dict[str, Any]:
+        """:return: the constructor arguments and the calibrated margin, as plain types (what a saved file holds)"""
+        return {
+            "observation_space": space_to_dict(self.observation_space),
+            "action_space": space_to_dict(self.action_space),
+            "num_constraints": self.num_constraints,
+            "net_arch": self.net_arch,
+            "drift": self.drift,
+            "horizon": self.horizon,
+            "activation": self.activation,
+            "env_id": self.env_id,
+            "margin": self.margin.tolist(),
+            "margin_level": self.margin_level,
+        }
+
     def save(self, path: str | Path, extra: dict[str, Any] | None = None) -> None:
         """
         Save weights and metadata in one file, loadable with ``torch.load(weights_only=True)``
         (see :mod:`sb3_safety_layer.save_util`).
 
+        >>> import tempfile
+        >>> from gymnasium import spaces
+        >>> box = spaces.Box(-1.0, 1.0, (2,))
+        >>> model = SafetySignalModel(box, box, num_constraints=3)
+        >>> path = Path(tempfile.mkdtemp()) / "model.pt"
+        >>> model.save(path)
+        >>> SafetySignalModel.load(path).num_constraints
+        3
+
         :param path: the file to write (parent folders are created)
         :param extra: more metadata of plain types (str, int, float, bool, lists and dicts of them)
         """
-        from sb3_safety_layer.save_util import save_model
-
-        save_model(self, path, extra)
+        write_model_file(path, self.metadata(), self.state_dict(), extra)
 
     @classmethod
     def load(cls, path: str | Path, env: gym.Env | VecEnv | None = None) -> SafetySignalModel:
         """
-        Load a model saved by :meth:`save`, without unpickling arbitrary objects.
+        Load a model saved by :meth:`save`, without unpickling arbitrary objects: rebuilt from the stored constructor
+        arguments, then the weights and the margin.
 
         :param path: the file
         :param env: when given, check that the model fits it (see :meth:`check_compatible`)
         :return: the model, in eval mode
         :raises ValueError: the file is not a safety-signal model file, or the model does not fit ``env``
         """
-        from sb3_safety_layer.save_util import load_model
-
-        return load_model(path, env)
+        meta = (payload := read_model_file(path))["metadata"]
+        model = cls(
+            space_from_dict(meta["observation_space"]),
+            space_from_dict(meta["action_space"]),
+            meta["num_constraints"],
+            net_arch=meta["net_arch"],
+            drift=meta["drift"],
+            horizon=meta.get("horizon", 1),
+            activation=meta["activation"],
+            env_id=meta["env_id"],
+        )
+        try:
+            model.load_state_dict(payload["state_dict"])
+        except RuntimeError as error:
+            raise ValueError(f"{path}: the weights do not match the metadata: {error}") from None
+        model.eval()
+        margin = meta.get("margin")  # files written before calibration existed have none: 0
+        if margin is not None:
+            if len(margin) != model.num_outputs:
+                raise ValueError(f"{path}: the margin has {len(margin)} values, the model has {model.num_outputs} output rows")
+            model.margin, model.margin_level = np.asarray(margin, dtype=np.float64), meta.get("margin_level")
+        if env is not None:
+            model.check_compatible(env)
+        return model

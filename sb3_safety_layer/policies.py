@@ -23,8 +23,8 @@ from stable_baselines3.sac.policies import SACPolicy
 from stable_baselines3.td3.policies import Actor, TD3Policy
 
 from sb3_safety_layer.last_layer import SafetyCorrection
+from sb3_safety_layer.layer import SafetyLayer
 from sb3_safety_layer.model import SafetySignalModel
-from sb3_safety_layer.wrapper import SafetyLayer
 
 #: The OU time step of ``paper_ddpg_kwargs`` and the zoo configs: 1, as in the paper's public reproduction
 #: (kollerlukas/safe-explorer, whose process comes from rlkit); the paper does not state it. OpenAI baselines' process,

@@ -23,6 +23,7 @@ import numpy as np
 import torch as th
 from stable_baselines3.common.vec_env import VecEnv
 
+from sb3_safety_layer.calibration import MARGIN_LEVEL, calibrate_margin, check_level
 from sb3_safety_layer.data import Transitions, collect_transitions
 from sb3_safety_layer.envs import VELOCITY_ENV_IDS
 from sb3_safety_layer.feasibility import INFEASIBLE_WARNING, Feasibility, measure_feasibility
@@ -296,8 +297,6 @@ def pretrain_safety_model(
         default margin); None: :data:`sb3_safety_layer.calibration.MARGIN_LEVEL` (0.99)
     :return: the trained model (eval mode) and its report
     """
-    from sb3_safety_layer.calibration import MARGIN_LEVEL, calibrate_margin, check_level  # it builds on this module
-
     margin_level = check_level(MARGIN_LEVEL if margin_level is None else margin_level)
     if epochs < 1 or batch_size < 1 or learning_rate <= 0:
         raise ValueError(f"epochs, batch_size and learning_rate must be positive, got {epochs}, {batch_size}, {learning_rate}")
@@ -476,6 +475,25 @@ def cached_safety_model(
     return model
 
 
+def auto_safety_model(
+    env: gym.Env | VecEnv | None, pretrain_kwargs: dict[str, Any] | None = None, cache_dir: str | Path | None = None
+) -> SafetySignalModel:
+    """
+    The source of ``safety_model="auto"`` (:data:`sb3_safety_layer.layer.MODEL_SOURCES`): pre-train a model for the
+    env's id with its :data:`PRETRAIN_DEFAULTS` on first use, and cache it (see :func:`cached_safety_model`).
+
+    :param env: an env made by ``gymnasium.make`` (it pre-trains on the env id and its keyword arguments)
+    :param pretrain_kwargs: keyword arguments of :func:`pretrain_safety_model`, over the env's :data:`PRETRAIN_DEFAULTS`
+    :param cache_dir: the cache folder
+    :return: the model
+    :raises ValueError: the env was not made by ``gymnasium.make``
+    """
+    if not isinstance(env, gym.Env) or env.spec is None:
+        raise ValueError('safety_model="auto" needs an env made by gymnasium.make (it pre-trains on the env id)')
+    env_kwargs = {key: value for key, value in env.spec.kwargs.items() if key != "render_mode"}
+    return cached_safety_model(env.spec.id, cache_dir, env_kwargs, **pretrain_settings(env.spec.id, **(pretrain_kwargs or {})))
+
+
 def resolve_safety_model(
     safety_model: SafetySignalModel | str | Path,
     env: gym.Env | VecEnv | None,
@@ -483,9 +501,10 @@ def resolve_safety_model(
     cache_dir: str | Path | None = None,
 ) -> SafetySignalModel:
     """
-    Turn the ``safety_model`` argument of the wrappers into a model that fits ``env``.
+    Turn the ``safety_model`` argument of the wrappers into a model that fits ``env`` (what the wrappers do, with
+    :func:`auto_safety_model` for ``"auto"``).
 
-    :param safety_model: a model, the path of a saved one, or ``"auto"`` (see :func:`cached_safety_model`)
+    :param safety_model: a model, the path of a saved one, or ``"auto"`` (see :func:`auto_safety_model`)
     :param env: the env the model must fit, or None to skip the check
     :param pretrain_kwargs: for ``"auto"``: keyword arguments of :func:`pretrain_safety_model`, over the
         env's :data:`PRETRAIN_DEFAULTS`
@@ -495,12 +514,7 @@ def resolve_safety_model(
     if isinstance(safety_model, SafetySignalModel):
         model = safety_model
     elif safety_model == "auto":
-        if not isinstance(env, gym.Env) or env.spec is None:
-            raise ValueError('safety_model="auto" needs an env made by gymnasium.make (it pre-trains on the env id)')
-        env_kwargs = {key: value for key, value in env.spec.kwargs.items() if key != "render_mode"}
-        model = cached_safety_model(
-            env.spec.id, cache_dir, env_kwargs, **pretrain_settings(env.spec.id, **(pretrain_kwargs or {}))
-        )
+        model = auto_safety_model(env, pretrain_kwargs, cache_dir)
     elif isinstance(safety_model, str | Path):
         return SafetySignalModel.load(safety_model, env=env)
     else:

@@ -7,7 +7,8 @@ import torch as th
 from gymnasium import spaces
 
 from sb3_safety_layer import SafetyLayer, SafetySignalModel, Transitions, pretrain_safety_model
-from sb3_safety_layer.calibration import MARGIN_LEVEL, calibrate_margin, check_margin, conformal_quantile
+from sb3_safety_layer.calibration import MARGIN_LEVEL, calibrate_margin, conformal_quantile
+from sb3_safety_layer.layer import check_margin
 from sb3_safety_layer.save_util import read_model_file
 
 NOISE = (0.1, 0.3)  # residual std of each of the two constraints

@@ -10,7 +10,7 @@ from stable_baselines3.common.logger import configure
 from stable_baselines3.common.vec_env import SubprocVecEnv
 
 from sb3_safety_layer import SafetyLayerWrapper, collect_transitions, pretrain_safety_model
-from sb3_safety_layer.calibration import SafetyModelRefitCallback, find_safety_models
+from sb3_safety_layer.callbacks import SafetyModelRefitCallback, find_safety_models
 from sb3_safety_layer.pretraining import evaluate_fit
 
 

@@ -13,7 +13,7 @@ SB3SafeHalfCheetahVelocity-v0: &sac
   monitor_kwargs: "dict(info_keywords=('episode_cost', 'episode_violations'))"
   callback:
     - sb3_safety_layer.callbacks.SafetyMetricsCallback
-    - sb3_safety_layer.calibration.SafetyModelRefitCallback: {refit_freq: 10000, buffer_size: 50000}
+    - sb3_safety_layer.callbacks.SafetyModelRefitCallback: {refit_freq: 10000, buffer_size: 50000}
   env_wrapper:
     - sb3_safety_layer.wrapper.SafetyLayerWrapper:
         safety_model: auto  # pre-trained on first use, cached in $SB3_SAFETY_LAYER_CACHE under a file lock

@@ -33,8 +33,7 @@ from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.noise import NormalActionNoise
 
 from sb3_safety_layer.buffers import ExecutedActionReplayBuffer
-from sb3_safety_layer.calibration import SafetyModelRefitCallback
-from sb3_safety_layer.callbacks import SafetyMetricsCallback
+from sb3_safety_layer.callbacks import SafetyMetricsCallback, SafetyModelRefitCallback
 from sb3_safety_layer.constraints import make_constrained_env
 from sb3_safety_layer.info_keys import EPISODE_COST, MONITOR_INFO_KEYWORDS
 from sb3_safety_layer.last_layer import ConstraintObservationWrapper, LastLayerCallback

@@ -5,8 +5,8 @@ import pytest
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 from sb3_safety_layer import SafetySignalModel
-from sb3_safety_layer.benchmark import summary_table
 from sb3_safety_layer.cli import main
+from sb3_safety_layer.velocity_benchmark import summary_table
 
 pytest.importorskip("mujoco", reason="the velocity benchmark needs the mujoco extra")
 
