@@ -24,6 +24,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import math
+import time
 from collections import deque
 from collections.abc import Iterable
 from operator import sub
@@ -36,7 +37,7 @@ import torch as th
 from stable_baselines3.common.callbacks import BaseCallback, EvalCallback
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecEnvWrapper
 
-from sb3_safety_layer.calibration import MARGIN_LEVEL, calibrate_margin, check_level
+from sb3_safety_layer.calibration import MARGIN_LEVEL, MarginTrigger, calibrate_margin, check_level
 from sb3_safety_layer.data import Transitions
 from sb3_safety_layer.info_keys import (
     ACTION_EXECUTED,
@@ -812,9 +813,16 @@ class SafetyModelRefitCallback(BaseCallback):
     With a horizon H > 1 only the one-step rows (the first K) are refitted: the agent does not hold its actions for H
     steps, so its transitions say nothing about the rows further ahead, which keep their pre-trained weights and margin.
 
+    A refit also follows the agent, between the periods: with ``trigger_alpha``, a :class:`MarginTrigger` tests every
+    step whether the newest transitions' residuals ``c(s') - info["safety_predicted_constraint_values"]`` exceed the
+    margin more often than its level allows, and a refit is due when it fires, at most one every ``min_refit_gap``
+    steps (so at most ``refit_freq / min_refit_gap`` times as many refits as the period alone). Each refit's cost is
+    bounded: ``epochs`` passes over at most ``buffer_size`` transitions.
+
     Logs ``safety/model_r2`` (worst held-out R² over the constraints, after the refit), ``safety/model_r2_before`` (the
-    same data, before), ``safety/margin`` (the largest one-step margin) and ``safety/refit_samples``. :attr:`history`
-    keeps one dict of these per refit.
+    same data, before), ``safety/margin`` (the largest one-step margin), ``safety/refit_samples``,
+    ``safety/refit_triggered`` (1: the trigger, 0: the period) and ``safety/refit_seconds``; with the trigger, also
+    ``safety/margin_exceedance`` (its largest share of exceedances). :attr:`history` keeps one dict of these per refit.
 
     :param refit_freq: env steps between refits
     :param buffer_size: number of recent transitions kept and fitted
@@ -824,6 +832,11 @@ class SafetyModelRefitCallback(BaseCallback):
     :param batch_size: minibatch size
     :param test_fraction: share of the transitions held out to measure R² and calibrate the margin
     :param margin_level: level of the margin; None: the model's own (``margin_level``), else :data:`MARGIN_LEVEL`
+    :param margin_near: None: the margin covers all held-out transitions; a share in (0, 1]: those nearest the limit
+        (see :func:`~sb3_safety_layer.calibration.calibrate_margin`)
+    :param trigger_alpha: None: refit by the period only; else the bound of :class:`MarginTrigger` that fires a refit
+    :param trigger_window: the newest transitions the trigger tests
+    :param min_refit_gap: the fewest env steps from one refit to a triggered one
     :param seed: seed of the splits and batches
     :param verbose: 1 to print a line per refit
     """
@@ -838,11 +851,21 @@ class SafetyModelRefitCallback(BaseCallback):
         batch_size: int = 256,
         test_fraction: float = 0.2,
         margin_level: float | None = None,
+        margin_near: float | None = None,
+        trigger_alpha: float | None = None,
+        trigger_window: int = 2_000,
+        min_refit_gap: int = 2_000,
         seed: int = 0,
         verbose: int = 0,
     ) -> None:
         super().__init__(verbose)
-        for name, value, minimum in (("refit_freq", refit_freq, 1), ("buffer_size", buffer_size, 2), ("epochs", epochs, 1)):
+        for name, value, minimum in (
+            ("refit_freq", refit_freq, 1),
+            ("buffer_size", buffer_size, 2),
+            ("epochs", epochs, 1),
+            ("trigger_window", trigger_window, 1),
+            ("min_refit_gap", min_refit_gap, 1),
+        ):
             if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
                 raise ValueError(f"expected {name} to be an integer >= {minimum}, got {value!r}")
         if not 0.0 < test_fraction < 1.0 or learning_rate <= 0 or batch_size < 1:
@@ -860,6 +883,14 @@ class SafetyModelRefitCallback(BaseCallback):
                 f"expected min_samples >= {needed}: a {level} margin needs {math.ceil(level / (1 - level))} held-out "
                 f"transitions at test_fraction {test_fraction}, got {min_samples!r}"
             )
+        if margin_near is not None and not 0.0 < margin_near <= 1.0:
+            raise ValueError(f"expected margin_near to be None or a share in (0, 1], got {margin_near!r}")
+        if trigger_alpha is not None and not 0.0 < trigger_alpha < 1.0:
+            raise ValueError(f"expected trigger_alpha to be None or in (0, 1), got {trigger_alpha!r}")
+        self.margin_near, self.trigger_alpha, self.trigger_window = margin_near, trigger_alpha, trigger_window
+        self.min_refit_gap = min_refit_gap
+        self.trigger: MarginTrigger | None = None
+        self._triggered = False
         self.seed = int(seed)
         self.history: list[dict[str, float]] = []
         self.models: list[SafetySignalModel] = []
@@ -869,6 +900,11 @@ class SafetyModelRefitCallback(BaseCallback):
 
     def _on_training_start(self) -> None:
         self.models = find_safety_models(self.training_env)
+        if self.trigger_alpha is not None and self.trigger is None:
+            model = self.models[0]
+            self.trigger = MarginTrigger(
+                model.num_constraints, self._level(), self.trigger_window, self.trigger_alpha, min(100, self.trigger_window)
+            )
         n_envs = self.training_env.num_envs
         if self.model.num_timesteps > 0 and len(self._pending) == n_envs:
             return  # a later ``learn`` call that continues the episodes: the recorded states still hold
@@ -897,14 +933,33 @@ class SafetyModelRefitCallback(BaseCallback):
             obs, constraints = self._pending[i]
             next_constraints = constraint_values(info, f"step info of env {i}")
             self._window.append((obs, np.asarray(info[ACTION_EXECUTED], dtype=np.float32), constraints, next_constraints))
+            if self.trigger is not None and SAFETY_PREDICTED_CONSTRAINT_VALUES in info:
+                self._test_margin(next_constraints, info[SAFETY_PREDICTED_CONSTRAINT_VALUES])
             if dones[i]:
                 next_constraints = constraint_values(self.training_env.unwrapped.reset_infos[i], f"reset info of env {i}")
             self._pending[i] = (new_obs[i], next_constraints)
         self._since_refit += len(dones)
-        if self._since_refit >= self.refit_freq and len(self._window) >= self.min_samples:
-            self._since_refit = 0
-            self.refit()
+        if len(self._window) >= self.min_samples:
+            if self._since_refit >= self.refit_freq:
+                self.refit(triggered=False)
+            elif self._triggered and self._since_refit >= self.min_refit_gap:
+                self.refit(triggered=True)
         return True
+
+    def _test_margin(self, next_constraints: np.ndarray, predicted: np.ndarray) -> None:
+        """
+        :param next_constraints: ``c(s')`` of a step
+        :param predicted: the layer's prediction of it, at the step
+        """
+        assert self.trigger is not None
+        model = self.models[0]
+        exceeded = next_constraints - predicted > model.margin[: model.num_constraints]
+        self._triggered |= self.trigger.update(exceeded)
+        self.logger.record("safety/margin_exceedance", self.trigger.exceedance)
+
+    def _level(self) -> float:
+        """:return: the level of the margin the refits calibrate"""
+        return self.margin_level or self.models[0].margin_level or MARGIN_LEVEL
 
     def recent_transitions(self) -> Transitions:
         """:return: the kept transitions, with only the one-step rows valid"""
@@ -917,20 +972,26 @@ class SafetyModelRefitCallback(BaseCallback):
         padded[:, :k] = next_constraints
         return Transitions(obs.reshape(n, -1), actions.reshape(n, -1), constraints, padded, valid, num_episodes=0)
 
-    def refit(self) -> dict[str, float]:
+    def refit(self, triggered: bool = False) -> dict[str, float]:
         """
         Fine-tune the model on the kept transitions and recalibrate its one-step margin.
 
+        :param triggered: the refit's reason: the trigger (else the period or a call), logged
         :return: the logged values of this refit
         """
+        start = time.perf_counter()
+        self._since_refit, self._triggered = 0, False
         model, data = self.models[0], self.recent_transitions()
         train, test = data.split(self.test_fraction, seed=self.seed + len(self.history))
         k = model.num_constraints
         before = min(evaluate_fit(model, test)[1][:k])
         generator = th.Generator().manual_seed(self.seed + len(self.history))
         train_safety_model(model, train, self.epochs, self.batch_size, self.learning_rate, generator, False)
-        level = self.margin_level or model.margin_level or MARGIN_LEVEL
-        model.margin, model.margin_level = calibrate_margin(model, test, level, rows=range(k)), level
+        level = self._level()
+        model.margin = calibrate_margin(model, test, level, rows=range(k), near=self.margin_near)
+        model.margin_level = level
+        if self.trigger is not None:
+            self.trigger.reset(level)
         for other in self.models[1:]:
             other.load_state_dict(model.state_dict())
             other.margin, other.margin_level = model.margin.copy(), level
@@ -940,6 +1001,8 @@ class SafetyModelRefitCallback(BaseCallback):
             "safety/model_r2_before": before,
             "safety/margin": float(model.margin[:k].max()),
             "safety/refit_samples": float(len(data)),
+            "safety/refit_triggered": float(triggered),
+            "safety/refit_seconds": time.perf_counter() - start,
         }
         for key, value in record.items():
             self.logger.record(key, value)

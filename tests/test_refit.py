@@ -1,3 +1,4 @@
+import copy
 import csv
 
 import gymnasium as gym
@@ -23,6 +24,11 @@ def wrong_model():
         model.biases[-1].neg_()
     model.invalidate_cache()
     return model
+
+
+@pytest.fixture(scope="module")
+def ball1d():
+    return pretrain_safety_model("Ball1D-v0", seed=0)  # the default budget: an exact model
 
 
 def fresh_r2(model):
@@ -110,3 +116,33 @@ def test_records_the_observations_the_layer_saw_under_vec_normalize(tmp_path):
     assert 0.0 <= position.min() and position.max() <= 1.0  # the ball's position, not its normalised value
     # consecutive transitions of one env chain: c(s') of one step is c(s) of that env's next one, within episodes
     np.testing.assert_allclose(data.next_constraints[:-2:2, :2], data.constraints[2::2], atol=1e-12)
+
+
+class GainShift(gym.ActionWrapper):
+    """The env's response to the action grows by ``gain`` from step ``at`` on: dynamics the model did not see."""
+
+    def __init__(self, env, at, gain=1.5):
+        super().__init__(env)
+        self.at, self.gain, self.steps = at, gain, 0
+
+    def action(self, action):
+        self.steps += 1
+        return action * self.gain if self.steps > self.at else action
+
+
+@pytest.mark.parametrize("shift_at", [1_200, None])
+def test_a_refit_follows_a_shift_of_the_dynamics_and_not_a_stationary_stream(ball1d, shift_at, tmp_path):
+    model = copy.deepcopy(ball1d[0])  # the refit changes it
+    inner = gym.make("Ball1D-v0")
+    env = SafetyLayerWrapper(GainShift(inner, shift_at) if shift_at else inner, model)
+    agent = TD3("MlpPolicy", env, learning_starts=10_000, seed=0)  # random actions only: no gradient step
+    agent.set_logger(configure(str(tmp_path), ["csv"]))
+    callback = SafetyModelRefitCallback(refit_freq=100_000, min_samples=500, epochs=2, trigger_alpha=1e-4, min_refit_gap=200)
+    agent.learn(2_400, callback=callback)
+    if shift_at is None:
+        assert callback.history == []  # the margin covers what the model sees: no refit
+        assert callback.trigger is not None and callback.trigger.exceedance < 0.02
+        return
+    assert callback.history and callback.history[0]["safety/refit_triggered"] == 1.0
+    assert shift_at < callback.history[0]["timesteps"] <= shift_at + 300  # within a few hundred steps of the shift
+    assert callback.history[0]["safety/refit_seconds"] > 0
