@@ -410,6 +410,20 @@ def _velocity_flags(sub: argparse.ArgumentParser) -> None:
     sub.add_argument("--pretrain-steps", type=int, default=defaults["pretrain_steps"], help="pre-training samples")
     sub.add_argument("--refit-freq", type=int, default=defaults["refit_freq"], help="steps between refits, 0: none")
     sub.add_argument("--refit-min-samples", type=int, default=defaults["refit_min_samples"], help="samples before a refit")
+    sub.add_argument(
+        "--refit-trigger",
+        type=float,
+        default=defaults["refit_trigger"],
+        metavar="ALPHA",
+        help="also refit when the newest residuals exceed the margin this unlikely under its level (e.g. 1e-4)",
+    )
+    sub.add_argument(
+        "--margin-near",
+        type=float,
+        default=defaults["margin_near"],
+        metavar="SHARE",
+        help="calibrate the refits' margin on this share of the transitions nearest the limit (e.g. 0.1)",
+    )
     _add_constraint_flag(sub)
     sub.set_defaults(run=velocity_command)
 

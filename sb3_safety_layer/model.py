@@ -210,6 +210,11 @@ class SafetySignalModel(nn.Module):
         """Forget the numpy copies of the weights; call it after changing the weights by hand."""
         self._numpy_params = {}
 
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        """Unpickled (an agent's zip holds its last layer's model): the numpy copies are rebuilt, whatever was saved."""
+        super().__setstate__(state)
+        self._numpy_params = {}
+
     def train(self, mode: bool = True) -> SafetySignalModel:
         self._numpy_params = {}
         return super().train(mode)

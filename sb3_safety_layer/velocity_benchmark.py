@@ -74,6 +74,10 @@ class BenchmarkRun:
     :param pretrain_steps: random-action samples of the layer's pre-training
     :param refit_freq: env steps between refits of the layer's model (0: no refit)
     :param refit_min_samples: transitions needed before the first refit
+    :param refit_trigger: None: refits by the period only; else the bound at which the margin's test fires a refit
+        between the periods (``trigger_alpha`` of :class:`~sb3_safety_layer.callbacks.SafetyModelRefitCallback`)
+    :param margin_near: None: the refits calibrate the margin on all held-out transitions; else on this share nearest
+        the limit
     :param constraint_fn: for an env without constraint info: the dotted path ``"module:function"`` of its
         ``constraint_fn(obs, info)`` (:class:`~sb3_safety_layer.constraints.ConstraintWrapper`), or None
     :raises ValueError: ``steps`` not above ``learning_starts`` (every step would be a random action)
@@ -89,6 +93,8 @@ class BenchmarkRun:
     pretrain_steps: int = 50_000
     refit_freq: int = 10_000
     refit_min_samples: int = 1_000
+    refit_trigger: float | None = None
+    margin_near: float | None = None
     constraint_fn: str | None = None
 
     def __post_init__(self) -> None:
@@ -161,7 +167,13 @@ def train_run(run: BenchmarkRun) -> dict[str, Any]:
         result.update(pretrain_r2=report.min_test_r2, pretrain_margin=report.margin)
         env = SafetyLayerWrapper(env, model)
         if run.refit_freq > 0:
-            refit = SafetyModelRefitCallback(refit_freq=run.refit_freq, min_samples=run.refit_min_samples, seed=run.seed)
+            refit = SafetyModelRefitCallback(
+                refit_freq=run.refit_freq,
+                min_samples=run.refit_min_samples,
+                margin_near=run.margin_near,
+                trigger_alpha=run.refit_trigger,
+                seed=run.seed,
+            )
             callbacks.append(refit)
         if run.method == "layer_last":
             env = ConstraintObservationWrapper(env)
@@ -321,6 +333,8 @@ def velocity_command(args: argparse.Namespace) -> int:
         pretrain_steps=args.pretrain_steps,
         refit_freq=args.refit_freq,
         refit_min_samples=args.refit_min_samples,
+        refit_trigger=args.refit_trigger,
+        margin_near=args.margin_near,
         constraint_fn=args.constraint_fn,
     )
     runs = [

@@ -1,3 +1,5 @@
+import copy
+import pickle
 import subprocess
 import sys
 
@@ -222,3 +224,13 @@ def test_auto_pretrains_with_the_env_defaults_under_the_callers_overrides(tmp_pa
     assert (model.drift, model.horizon) == (True, 20)  # the env's PRETRAIN_DEFAULTS
     model = resolve_safety_model("auto", env, pretrain_kwargs={**small, "horizon": 1}, cache_dir=tmp_path)
     assert (model.drift, model.horizon) == (True, 1)
+
+
+def test_an_unpickled_model_rebuilds_its_numpy_copies(ball3d):
+    """An agent's zip pickles its last layer's model, with whatever cache an older version kept."""
+    model = copy.deepcopy(ball3d[0])
+    obs = collect_transitions("Ball3D-v0", 8, seed=3).observations
+    expected = model.predict(obs)[0]
+    model._numpy_params = [np.zeros(1)]  # the list an older version cached
+    clone = pickle.loads(pickle.dumps(model))
+    np.testing.assert_array_equal(clone.predict(obs)[0], expected)
