@@ -1,8 +1,8 @@
 import copy
-import pickle
 import subprocess
 import sys
 
+import cloudpickle
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -232,5 +232,5 @@ def test_an_unpickled_model_rebuilds_its_numpy_copies(ball3d):
     obs = collect_transitions("Ball3D-v0", 8, seed=3).observations
     expected = model.predict(obs)[0]
     model._numpy_params = [np.zeros(1)]  # the list an older version cached
-    clone = pickle.loads(pickle.dumps(model))
+    clone = cloudpickle.loads(cloudpickle.dumps(model))  # as SB3 saves an agent's data
     np.testing.assert_array_equal(clone.predict(obs)[0], expected)
