@@ -47,6 +47,16 @@ class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
 # ---------------------------------------------------------------------------------------------------------
 
 
+def _add_executor_flags(sub: argparse.ArgumentParser) -> None:
+    """Where a grid's runs train: ``--n-jobs`` local processes or a Ray cluster (``--ray-address``)."""
+    sub.add_argument("--n-jobs", type=int, default=1, help="runs in parallel on this machine")
+    sub.add_argument(
+        "--ray-address",
+        default=None,
+        help="run the grid on a Ray cluster at this address ('local': start a local instance; needs the ray extra)",
+    )
+
+
 def _add_constraint_flag(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--constraint-fn",
@@ -350,12 +360,7 @@ def _reproduce_flags(sub: argparse.ArgumentParser) -> None:
     sub.add_argument("--seed-list", default=None, metavar="S1,S2,...", help="the seeds to run instead of --seeds, e.g. 3,4")
     sub.add_argument("--episodes", type=int, default=100, help="training episodes per run")
     sub.add_argument("--out", required=True, help="output folder")
-    sub.add_argument("--n-jobs", type=int, default=1, help="runs in parallel on this machine")
-    sub.add_argument(
-        "--ray-address",
-        default=None,
-        help="run the grid on a Ray cluster at this address ('local': start a local instance; needs the ray extra)",
-    )
+    _add_executor_flags(sub)
     sub.add_argument("--algo", default="ddpg", choices=sorted(ALGOS), help="algorithm (DDPG is the paper's)")
     sub.add_argument(
         "--noise-dt",
@@ -410,6 +415,7 @@ def _velocity_flags(sub: argparse.ArgumentParser) -> None:
     sub.add_argument("--pretrain-steps", type=int, default=defaults["pretrain_steps"], help="pre-training samples")
     sub.add_argument("--refit-freq", type=int, default=defaults["refit_freq"], help="steps between refits, 0: none")
     sub.add_argument("--refit-min-samples", type=int, default=defaults["refit_min_samples"], help="samples before a refit")
+    _add_executor_flags(sub)
     sub.add_argument(
         "--refit-trigger",
         type=float,

@@ -17,7 +17,7 @@ from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass
 from multiprocessing import get_context
 from pathlib import Path
-from typing import Any, NamedTuple, Protocol
+from typing import Any, NamedTuple, Protocol, TypeVar
 
 import gymnasium as gym
 import numpy as np
@@ -173,10 +173,15 @@ def run_one(run: Run) -> Path:
     return run.folder / "monitor.csv"
 
 
+#: A run of a grid (of ``reproduce`` or ``velocity``) and what its function returns
+RunT = TypeVar("RunT")
+ResultT = TypeVar("ResultT")
+
+
 class Executor(Protocol):
     """Runs a function on every item of a grid and returns the results in order (see :func:`make_executor`)."""
 
-    def map(self, function: Callable[[Run], Path], runs: Sequence[Run]) -> list[Path]:
+    def map(self, function: Callable[[RunT], ResultT], runs: Sequence[RunT]) -> list[ResultT]:
         """
         :param function: a picklable function of one run
         :param runs: the runs
@@ -197,7 +202,7 @@ class LocalExecutor:
             raise ValueError(f"n_jobs must be an integer >= 1, got {n_jobs!r}")
         self.n_jobs = n_jobs
 
-    def map(self, function: Callable[[Run], Path], runs: Sequence[Run]) -> list[Path]:
+    def map(self, function: Callable[[RunT], ResultT], runs: Sequence[RunT]) -> list[ResultT]:
         if self.n_jobs == 1 or len(runs) <= 1:
             return [function(run) for run in runs]
         with ProcessPoolExecutor(min(self.n_jobs, len(runs)), mp_context=get_context("spawn")) as pool:
@@ -220,7 +225,7 @@ class RayExecutor:
         self.address = address
         self.init_kwargs = init_kwargs
 
-    def map(self, function: Callable[[Run], Path], runs: Sequence[Run]) -> list[Path]:
+    def map(self, function: Callable[[RunT], ResultT], runs: Sequence[RunT]) -> list[ResultT]:
         try:
             import ray
         except ImportError as error:

@@ -27,6 +27,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import torch as th
+from filelock import FileLock
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.monitor import Monitor
@@ -35,6 +36,7 @@ from stable_baselines3.common.noise import NormalActionNoise
 from sb3_safety_layer.buffers import ExecutedActionReplayBuffer
 from sb3_safety_layer.callbacks import SafetyMetricsCallback, SafetyModelRefitCallback
 from sb3_safety_layer.constraints import make_constrained_env
+from sb3_safety_layer.experiments import Executor, LocalExecutor, make_executor
 from sb3_safety_layer.info_keys import EPISODE_COST, MONITOR_INFO_KEYWORDS
 from sb3_safety_layer.last_layer import ConstraintObservationWrapper, LastLayerCallback
 from sb3_safety_layer.policies import SafeSACPolicy, SafeTD3Policy
@@ -243,6 +245,11 @@ def write_report(out: Path) -> list[dict[str, Any]]:
     :param out: the benchmark's output folder
     :return: the results of the finished runs
     """
+    with FileLock(out / ".report.lock"):  # runs finishing at once in other processes write it too
+        return _write_report(out)
+
+
+def _write_report(out: Path) -> list[dict[str, Any]]:
     runs = finished_runs(out)
     with open(out / "episodes.csv", "w", newline="") as file:
         writer = csv.DictWriter(file, fieldnames=EPISODE_COLUMNS)
@@ -298,30 +305,42 @@ def _spread(values: np.ndarray, spec: str) -> str:
     return f"{format(values.mean(), spec)} ({format(values.min(), spec)}-{format(values.max(), spec)})"
 
 
-def run_benchmark(runs: Sequence[BenchmarkRun], out: str | Path, verbose: int = 1) -> list[dict[str, Any]]:
+def run_benchmark(
+    runs: Sequence[BenchmarkRun], out: str | Path, verbose: int = 1, executor: Executor | None = None
+) -> list[dict[str, Any]]:
     """
-    Train the runs one after another (skipping finished ones) and rewrite the report (:func:`write_report`) after each.
+    Train the runs (skipping finished ones), each rewriting the report (:func:`write_report`) when it finishes.
 
     :param runs: the runs
     :param out: the output folder
     :param verbose: 1 to print a line per run
+    :param executor: where the runs train (:func:`~sb3_safety_layer.experiments.make_executor`: local processes or a
+        Ray cluster); None: one after another in this process
     :return: the results of the runs
     """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    results = []
-    for run in runs:
-        finished = (run.folder / RESULT_FILE).is_file()
-        result = train_run(run)
-        results.append(result)
-        write_report(out)
-        if verbose:
-            state = "done before, skipped" if finished else f"{result['seconds']:.0f} s"
+    results = (executor or LocalExecutor()).map(train_and_report, runs)
+    write_report(out)
+    if verbose:
+        for run, result in zip(runs, results, strict=True):
             print(
                 f"{run.env_id} {run.algo} {run.method} seed {run.seed}: cost {result['cumulative_cost']:.0f} "
-                f"({100 * result['over_limit_share']:.2f} % of steps), final return {result['final_return']:.0f} ({state})"
+                f"({100 * result['over_limit_share']:.2f} % of steps), final return {result['final_return']:.0f} "
+                f"({'done before, skipped' if result['skipped'] else format(result['seconds'], '.0f') + ' s'})"
             )
     return results
+
+
+def train_and_report(run: BenchmarkRun) -> dict[str, Any]:
+    """
+    :param run: a run
+    :return: its result (:func:`train_run`), with ``skipped`` set when it had finished before; the report is rewritten
+    """
+    finished = (run.folder / RESULT_FILE).is_file()
+    result = train_run(run)
+    write_report(run.out)
+    return {**result, "skipped": finished}
 
 
 def velocity_command(args: argparse.Namespace) -> int:
@@ -344,7 +363,7 @@ def velocity_command(args: argparse.Namespace) -> int:
         for method in args.methods
         for seed in args.seeds
     ]
-    results = run_benchmark(runs, args.out)
+    results = run_benchmark(runs, args.out, executor=make_executor(args.n_jobs, args.ray_address))
     print(summary_table(results))
     print(f"episodes: {Path(args.out) / 'episodes.csv'}, figures: {Path(args.out) / '<env>' / 'learning_curves.png'}")
     return 0

@@ -66,3 +66,15 @@ def test_velocity_with_the_layer_as_the_actors_last_layer(tmp_path):
     result = json.loads((out / "SB3SafeHopperVelocity-v0" / "sac_layer_last" / "seed_0" / "result.json").read_text())
     assert result["method"] == "layer_last" and result["steps"] == 600 and len(result["refits"]) == 1
     assert "layer_last" in (out / "summary.md").read_text()
+
+
+def test_velocity_on_a_ray_cluster_with_the_refit_trigger_and_the_near_margin(tmp_path):
+    pytest.importorskip("ray", reason="needs the ray extra")
+    out = tmp_path / "velocity"
+    extra = ["--algos", "sac", "--methods", "layer", "--refit-trigger", "1e-4", "--margin-near", "0.5"]
+    assert main([*ARGS, *extra, "--ray-address", "local", "--out", str(out)]) == 0
+    result = json.loads((out / "SB3SafeHopperVelocity-v0" / "sac_layer" / "seed_0" / "result.json").read_text())
+    assert result["refit_trigger"] == 1e-4 and result["margin_near"] == 0.5
+    (refit,) = result["refits"]  # the period's, at step 600 (the trigger needs min_refit_gap = 2000 steps)
+    assert refit["safety/refit_triggered"] == 0.0 and refit["safety/refit_seconds"] > 0
+    assert "SB3SafeHopperVelocity-v0 | SAC | layer" in (out / "summary.md").read_text()
