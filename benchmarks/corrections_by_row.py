@@ -5,7 +5,9 @@ model with a horizon H > 1 asks that the action, held for H steps, stay safe).
 For each ``reproduce`` run folder given (``model.zip``, ``safety_model.pt``, ``run.json``), the saved final agent is
 rolled out deterministically through its layer, as in the evaluation episodes, and the table gives the share of steps
 the layer corrected and the share whose proposal crossed a next-step row (the steps the paper's layer would have
-corrected). ``python benchmarks/corrections_by_row.py docs/results/paper/SpaceshipArena-v0/<method>/seed_0 ...``
+corrected). ``python benchmarks/corrections_by_row.py docs/results/paper/SpaceshipArena-v0/<method>/seed_0 ...``;
+without folders, every Spaceship run under ``docs/results/paper`` whose agent is on disk (``reproduce`` writes
+``model.zip``; git keeps it out of the repository, at a few MB each).
 """
 
 import argparse
@@ -18,6 +20,8 @@ import torch as th
 from sb3_safety_layer import SafetySignalModel
 from sb3_safety_layer.info_keys import ACTION_PROPOSED, CONSTRAINT_VALUES, SAFETY_INTERVENED
 from sb3_safety_layer.training import ALGOS, make_env
+
+PAPER_RUNS = Path(__file__).resolve().parents[1] / "docs" / "results" / "paper"
 
 
 def row_shares(folder: Path, episodes: int) -> tuple[int, float, float]:
@@ -44,12 +48,16 @@ def row_shares(folder: Path, episodes: int) -> tuple[int, float, float]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("folders", nargs="+", type=Path, help="run folders of reproduce")
+    parser.add_argument("folders", nargs="*", type=Path, help="run folders of reproduce")
     parser.add_argument("--episodes", type=int, default=10, help="deterministic episodes per run")
     args = parser.parse_args()
     th.set_num_threads(1)
+    folders = args.folders or sorted(path.parent for path in PAPER_RUNS.glob("Spaceship*/*/seed_*/model.zip"))
+    if not folders:
+        print(f"no saved agents under {PAPER_RUNS}: train some with reproduce first")
+        return
     print("| run | H | steps | corrected | a next-step row crossed |\n|---|---|---|---|---|")
-    for folder in args.folders:
+    for folder in folders:
         steps, corrected, next_step = row_shares(folder, args.episodes)
         horizon = SafetySignalModel.load(folder / "safety_model.pt").horizon
         name = "/".join(folder.parts[-3:])
