@@ -12,7 +12,9 @@ batched active-set search (:func:`_working_sets`) follows; the rest go to daqp o
 
 from __future__ import annotations
 
+import math
 from functools import lru_cache
+from operator import le, mul
 from typing import NamedTuple
 
 import numpy as np
@@ -29,6 +31,9 @@ _EPS = EPS
 # many of those it leaves (below, their numpy calls cost more than daqp's solves: docs/safety_layer.md, "The runtime
 # layer").
 _CLOSED_MIN, _SEARCH_MIN = 3, 8
+# The layer's own steps (solve_one, solve_samples below _CLOSED_MIN): a sample with at most this many entries in g
+# takes the closed form on Python floats first (:func:`one_row_sample`, cheaper than daqp's call there).
+_SMALL_ROWS = 48
 
 
 class ActiveSet(NamedTuple):
@@ -169,6 +174,53 @@ def one_row(
     return action, rows, held, settled
 
 
+def one_row_sample(
+    mu: list[float], offset: list[float], g: list[list[float]], values: list[float], low: list[float], high: list[float]
+) -> tuple[list[float], int, list[float]] | None:
+    """
+    :func:`one_row` for one small sample on Python floats, its common case only: the row of the largest
+    ``λ_i = v_i / g_iᵀg_i``, the point ``mu - λ g_i`` kept if it lies inside the box and meets the KKT conditions (the
+    same tolerance), where it is the exact QP's optimum.
+
+    >>> one_row_sample([1.0, 1.0], [-1.0], [[1.0, 1.0]], [1.0], [-1.0, -1.0], [1.0, 1.0])  # a_0 + a_1 <= 1
+    ([0.5, 0.5], 0, [0.0])
+
+    :param mu: the proposed action (d,)
+    :param offset: ``c + h + margin`` of every row (R,)
+    :param g: the rows' gradients (R, d)
+    :param values: ``offset + g mu`` (R,)
+    :param low: the lower bound of the box (d,)
+    :param high: the upper bound (d,)
+    :return: the action, its active row and the rows' values ``offset + g a`` there, or None where the closed form does
+        not settle the sample (a bound reached, another row crossed, a crossed row that cannot act): a solver's case
+    """
+    best, lam, inv_norms, scale = -1, 0.0, [], 0.0
+    for i, (row, value, o) in enumerate(zip(g, values, offset, strict=True)):
+        sq_norm = sum(map(mul, row, row))
+        if sq_norm <= _EPS:
+            if value > 0.0:
+                return None
+            inv_norms.append(0.0)
+            continue
+        inv_norm = 1.0 / math.sqrt(sq_norm)
+        inv_norms.append(inv_norm)
+        scale = max(scale, abs(o * inv_norm))
+        if value > 0.0 and value / sq_norm > lam:
+            best, lam = i, value / sq_norm
+    if best < 0:
+        return None
+    action = [m - lam * x for m, x in zip(mu, g[best], strict=True)]
+    if not (all(map(le, low, action)) and all(map(le, action, high))):
+        return None
+    tol, after = _KKT_TOL * (1.0 + max(map(abs, mu)) + scale), []
+    for o, row, inv_norm in zip(offset, g, inv_norms, strict=True):
+        value = o + sum(map(mul, row, action))
+        if value * inv_norm > tol:
+            return None
+        after.append(value)
+    return action, best, after
+
+
 def _held_at_bounds(
     mu: np.ndarray,
     value: np.ndarray,
@@ -302,6 +354,84 @@ def _correct(
     return action, rows, fixed, infeasible, len(todo)
 
 
+def solve_one(
+    mu: np.ndarray,
+    offset: np.ndarray,
+    g: np.ndarray,
+    values: np.ndarray,
+    low: np.ndarray,
+    high: np.ndarray,
+    mode: str = "qp",
+    soft_weight: float | None = None,
+) -> tuple[np.ndarray, np.ndarray, int, bool]:
+    """
+    :func:`solve_needed` for one sample that needs a correction (the single-env layer's step): the closed form of
+    :func:`one_row_sample` first where it applies, else the batch of one.
+
+    >>> mu, g = np.array([1.0, 1.0]), np.array([[1.0, 1.0]])  # a_0 + a_1 <= 1
+    >>> solve_one(mu, np.array([-1.0]), g, np.array([1.0]), -np.ones(2), np.ones(2))
+    (array([0.5, 0.5]), array([0.]), 1, False)
+
+    :param mu: the proposed action (d,), finite, float64
+    :param offset: ``c + h + margin`` of every row (R,)
+    :param g: the rows' gradients (R, d)
+    :param values: ``offset + g mu`` (R,)
+    :param low: the lower bound of the box (d,)
+    :param high: the upper bound (d,)
+    :param mode: ``"qp"`` or ``"dalal"``
+    :param soft_weight: ``"qp"``: None, or the L1 weight of an infeasible sample
+    :return: the action (d,), finite and inside the box, the rows' values there (R,), its number of active rows, and
+        whether it is infeasible
+    :raises ValueError: the rows are not finite
+    """
+    vs = values.tolist()
+    if mode == "qp" and g.size <= _SMALL_ROWS and math.isfinite(sum(vs)):
+        found = one_row_sample(mu.tolist(), offset.tolist(), g.tolist(), vs, low.tolist(), high.tolist())
+        if found is not None:
+            return np.array(found[0]), np.array(found[2]), 1, False
+    action, rows, _, infeasible, _ = solve_needed(
+        mu[None], offset[None], g[None], values[None], low, high, mode, soft_weight, True
+    )
+    after = g @ action[0]
+    after += offset
+    return action[0], after, rows[0].tolist().count(True), bool(infeasible[0])
+
+
+def solve_samples(
+    mu: np.ndarray,
+    offset: np.ndarray,
+    g: np.ndarray,
+    values: np.ndarray,
+    todo: list[int],
+    low: np.ndarray,
+    high: np.ndarray,
+    mode: str = "qp",
+    soft_weight: float | None = None,
+) -> tuple[np.ndarray, np.ndarray, list[int], list[bool]]:
+    """
+    The correction of the samples ``todo`` of a batch, those that need one (the layer's VecEnv step, which has found
+    them): :func:`solve_needed` on them, a handful straight to daqp. The points are those of :func:`solve_batch` with
+    ``few_to_daqp=True``.
+
+    :param mu: the proposed actions (B, d), finite, float64
+    :param offset: ``c + h + margin`` of every row (B, R)
+    :param g: the rows' gradients (B, R, d)
+    :param values: ``offset + g mu`` (B, R)
+    :param todo: the samples to correct (from :func:`~sb3_safety_layer.projection.needs_correction`)
+    :param low: the lower bound of the box (d,)
+    :param high: the upper bound (d,)
+    :param mode: ``"qp"`` or ``"dalal"``
+    :param soft_weight: ``"qp"``: None, or the L1 weight of infeasible samples
+    :return: their actions (n, d), finite and inside the box, the rows' values there (n, R), their numbers of active
+        rows and their infeasibility flags
+    :raises ValueError: the rows of a sample are not finite
+    """
+    index = np.array(todo)
+    sub = offset[index], g[index]
+    action, rows, _, infeasible, _ = solve_needed(mu[index], *sub, values[index], low, high, mode, soft_weight, True)
+    return action, sub[0] + (sub[1] @ action[:, :, None])[:, :, 0], rows.sum(axis=1).tolist(), infeasible.tolist()
+
+
 def solve_batch(
     mu: np.ndarray,
     offset: np.ndarray,
@@ -347,13 +477,11 @@ def solve_batch(
     if not todo:
         return ActiveSet(mu.copy(), _false(values.shape), _false(mu.shape), _false((len(mu),)), 0, [], values)
     if len(todo) == len(mu):  # a single env's correcting step: no subset to take
-        action, rows, fixed, infeasible, calls = _solve_needed(
-            mu, offset, g, values, low, high, mode, soft_weight, few_to_daqp
-        )
+        action, rows, fixed, infeasible, calls = solve_needed(mu, offset, g, values, low, high, mode, soft_weight, few_to_daqp)
         return ActiveSet(action, rows, fixed, infeasible, calls, todo, offset + (g @ action[:, :, None])[:, :, 0])
     index = np.array(todo)
     sub = mu[index], offset[index], g[index], values[index]
-    part_action, *part, calls = _solve_needed(*sub, low, high, mode, soft_weight, few_to_daqp)
+    part_action, *part, calls = solve_needed(*sub, low, high, mode, soft_weight, few_to_daqp)
     action, values = mu.copy(), values.copy()
     rows, fixed, infeasible = np.zeros(values.shape, dtype=bool), np.zeros(mu.shape, dtype=bool), np.zeros(len(mu), dtype=bool)
     action[index], rows[index], fixed[index], infeasible[index] = part_action, *part
@@ -361,7 +489,7 @@ def solve_batch(
     return ActiveSet(action, rows, fixed, infeasible, calls, todo, values)
 
 
-def _solve_needed(
+def solve_needed(
     mu: np.ndarray,
     offset: np.ndarray,
     g: np.ndarray,
@@ -373,8 +501,8 @@ def _solve_needed(
     few_to_daqp: bool,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, int]:
     """
-    The correction of samples that all need one (see :func:`solve_batch`): the one finiteness check of their rows
-    first, the one final check of their actions last.
+    The correction of samples that all need one (see :func:`solve_batch`, which finds them; the layer's one-env step
+    calls it directly): the one finiteness check of their rows first, the one final check of their actions last.
 
     :return: their actions (finite, inside the box), active rows, held components, infeasibility flags and daqp calls
     :raises ValueError: the rows are not finite

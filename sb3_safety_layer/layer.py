@@ -22,7 +22,7 @@ import numpy as np
 from gymnasium import spaces
 from stable_baselines3.common.vec_env import VecEnv
 
-from sb3_safety_layer.active_set import ActiveSet, solve_batch
+from sb3_safety_layer.active_set import solve_one, solve_samples
 from sb3_safety_layer.info_keys import (
     ACTION_EXECUTED,
     ACTION_PROPOSED,
@@ -34,7 +34,7 @@ from sb3_safety_layer.info_keys import (
     SAFETY_SOLVE_TIME,
 )
 from sb3_safety_layer.model import SafetySignalModel
-from sb3_safety_layer.projection import all_finite
+from sb3_safety_layer.projection import all_finite, feasible_sample, needs_correction
 
 MODES = ("qp", "dalal")
 
@@ -116,6 +116,8 @@ class SafetyLayer:
         self._margin = None if margin is None else check_margin(margin, safety_model)
         self._low = action_space.low.astype(np.float64).reshape(-1)
         self._high = action_space.high.astype(np.float64).reshape(-1)
+        self._bounds = self._low.tolist(), self._high.tolist()  # for one sample's feasibility test on Python floats
+        self._flat = len(action_space.shape) == 1
 
     @property
     def margin(self) -> np.ndarray:
@@ -138,6 +140,60 @@ class SafetyLayer:
         if not all_finite(proposed):
             raise ValueError(f"the proposed action contains NaN or inf: {action}")
         return proposed.reshape(math.prod(batch_shape), -1)
+
+    def check_one(self, action: Any) -> np.ndarray:
+        """
+        :meth:`check_action` for one env's action.
+
+        :param action: the proposed action
+        :return: a float64 copy, flat (d,)
+        :raises ValueError: the action has the wrong shape or is not finite
+        """
+        proposed = np.array(action, dtype=np.float64)
+        if proposed.shape != self.action_space.shape:
+            raise ValueError(f"expected an action of shape {self.action_space.shape}, got {proposed.shape}")
+        if not all_finite(proposed):
+            raise ValueError(f"the proposed action contains NaN or inf: {action}")
+        return proposed if self._flat else proposed.reshape(-1)
+
+    def correct_one(self, obs: np.ndarray, constraints: np.ndarray, proposed: np.ndarray) -> tuple[np.ndarray, dict[str, Any]]:
+        """
+        The layer's step for one env (trusted inputs): :meth:`correct_batch` for a batch of one, with the common
+        case (nothing to correct) answered on the spot.
+
+        :param obs: the observation as a batch of one (1, obs_dim), float64
+        :param constraints: the constraint values (K,), float64
+        :param proposed: the checked proposed action (d,), float64
+        :return: the executed action (d,), float64, finite and inside the box, and the step's info entries
+        """
+        model, margin = self.model, self.margin
+        g, h = model.predict_rows(obs)
+        g = g[0]
+        start = time.perf_counter()
+        offset = model.tile(constraints) + margin
+        if h is not None:
+            offset += h[0]
+        values = g @ proposed
+        values += offset
+        if feasible_sample(values, proposed.tolist(), *self._bounds):
+            executed, distance, count, flag = proposed.copy(), 0.0, 0, False
+        else:
+            executed, values, count, flag = solve_one(
+                proposed, offset, g, values, self._low, self._high, self.mode, self.soft_weight
+            )
+            distance = math.dist(executed.tolist(), proposed.tolist())
+        seconds = time.perf_counter() - start
+        k = model.num_constraints  # the next step's prediction: the first K outputs
+        prediction = values - margin if model.horizon == 1 else values[:k] - margin[:k]
+        return executed, self._info(proposed, executed, prediction, distance, count, flag, seconds)
+
+    def to_space_one(self, executed: np.ndarray) -> np.ndarray:
+        """
+        :param executed: one executed action (d,), float64, inside the box
+        :return: the same in the action space's dtype and shape, a new array
+        """
+        action = executed.astype(self.action_space.dtype)
+        return action if self._flat else action.reshape(self.action_space.shape)
 
     def correct(
         self, obs: np.ndarray, constraints: np.ndarray, proposed: np.ndarray
@@ -182,9 +238,18 @@ class SafetyLayer:
         """
         offset, g = self.linearised(obs, constraints)
         start = time.perf_counter()
-        solved = solve_batch(proposed, offset, g, self._low, self._high, self.mode, self.soft_weight, few_to_daqp=True)
+        values = offset + (g @ proposed[:, :, None])[:, :, 0]
+        todo, executed = needs_correction(values, proposed, self._low, self._high), proposed.copy()
+        counts: list[int] = []
+        flags: list[bool] = []
+        if todo:
+            action, after, counts, flags = solve_samples(
+                proposed, offset, g, values, todo, self._low, self._high, self.mode, self.soft_weight
+            )
+            index = np.array(todo)
+            executed[index], values[index] = action, after
         share = (time.perf_counter() - start) / len(proposed)
-        return solved.action, self._infos(proposed, solved, share)
+        return executed, self._infos(proposed, executed, values, todo, counts, flags, share)
 
     def linearised(self, obs: np.ndarray, constraints: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """
@@ -193,34 +258,49 @@ class SafetyLayer:
         :return: the rows ``offset + g a <= 0`` of each sample, one model pass for the batch: offsets
             ``c + h + margin`` (B, H * K) and gradients ``g`` (B, H * K, d)
         """
-        g, h = self.model.predict(obs)
+        g, h = self.model.predict_rows(np.asarray(obs, dtype=np.float64))
         offset = self.model.tile(constraints) + self.margin
-        if self.model.drift:
+        if h is not None:
             offset += h
         return offset, g
 
-    def _infos(self, proposed: np.ndarray, solved: ActiveSet, share: float) -> list[dict[str, Any]]:
+    def _infos(
+        self,
+        proposed: np.ndarray,
+        executed: np.ndarray,
+        values: np.ndarray,
+        corrected: list[int],
+        counts: list[int],
+        flags: list[bool],
+        share: float,
+    ) -> list[dict[str, Any]]:
         """
         :param proposed: the proposed actions (B, d)
-        :param solved: their correction
+        :param executed: the executed ones (B, d)
+        :param values: the rows' values at the executed actions (B, R)
+        :param corrected: the samples that needed a correction
+        :param counts: their numbers of active rows
+        :param flags: their infeasibility flags
         :param share: each sample's share of the solve time
         :return: each sample's info entries (views into the batch's arrays; scalars only computed where corrected)
         """
-        size, k = len(proposed), self.model.num_constraints  # the next step's prediction: the first K outputs
-        predicted, executed = solved.values[:, :k] - self.margin[:k], solved.action
-        norm, active, infeasible = [0.0] * size, [0] * size, [False] * size
-        corrected = solved.corrected
-        if corrected:
-            counts, flags = solved.rows[corrected].sum(axis=1).tolist(), solved.infeasible[corrected].tolist()
-            for i, count, flag in zip(corrected, counts, flags, strict=True):
-                norm[i], active[i], infeasible[i] = math.dist(executed[i].tolist(), proposed[i].tolist()), count, flag
-        info = self._info
-        return [
-            info(mu, a, prediction, distance, count, flag, share)
-            for mu, a, prediction, distance, count, flag in zip(
-                proposed, executed, predicted, norm, active, infeasible, strict=True
-            )
+        k = self.model.num_constraints  # the next step's prediction: the first K outputs
+        predicted, info = values[:, :k] - self.margin[:k], self._info
+        infos = [
+            info(mu, a, prediction, 0.0, 0, False, share)
+            for mu, a, prediction in zip(proposed, executed, predicted, strict=True)
         ]
+        for i, count, flag in zip(corrected, counts, flags, strict=True):
+            infos[i] = info(
+                proposed[i],
+                executed[i],
+                predicted[i],
+                math.dist(executed[i].tolist(), proposed[i].tolist()),
+                count,
+                flag,
+                share,
+            )
+        return infos
 
     @staticmethod
     def _info(

@@ -151,8 +151,8 @@ class SafetySignalModel(nn.Module):
 
     def predict(self, observation: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """
-        The fast numpy path that the wrapper calls every step (no torch dispatch; float64, with the input
-        standardisation and the output scale folded into the first and last layers).
+        The fast numpy path (no torch dispatch; float64, with the input standardisation and the output scale folded
+        into the first and last layers).
 
         :param observation: one observation (obs_dim,) or a batch (B, obs_dim)
         :return: ``g`` of shape (H * K, |A|) or (B, H * K, |A|) and ``h`` of shape (H * K,) or (B, H * K), float64
@@ -161,17 +161,32 @@ class SafetySignalModel(nn.Module):
         single = obs.ndim <= 1
         if (obs.size if single else obs.shape[-1]) != self.obs_dim:
             raise ValueError(f"expected observations of size {self.obs_dim}, got shape {obs.shape}")
+        g, h = self.predict_rows(obs.reshape(1, -1) if single else obs.reshape(-1, self.obs_dim))
+        if h is None:
+            h = np.zeros(g.shape[:-1])
+        return (g[0], h[0]) if single else (g, h)
+
+    def predict_rows(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """
+        :meth:`predict` on trusted input, the layer's call at every step.
+
+        :param obs: a batch of observations (B, obs_dim), float64
+        :return: ``g`` (B, H * K, |A|) and the drift ``h`` (B, H * K), or None without the drift term
+        """
         layers = self._numpy_params or self._numpy_parameters()
-        x = (obs.reshape(1, -1) if single else obs.reshape(-1, self.obs_dim)) @ layers[0]  # all first layers at once
+        size, rows = len(obs), self.num_outputs
+        x = obs @ layers[0]  # all first layers at once
         x += layers[1]
-        x = x.reshape(len(x), self.num_outputs, -1).transpose(1, 0, 2)  # (H * K, B, hidden): one product per network
+        # (H * K, B, hidden): one product per network (for one sample a reshape, no transpose)
+        x = x.reshape(rows, 1, -1) if size == 1 else x.reshape(size, rows, -1).transpose(1, 0, 2)
+        relu = self.activation == "relu"
         for i in range(2, len(layers), 2):
-            x = np.maximum(x, 0.0, out=x) if self.activation == "relu" else self._numpy_activation(x)
+            x = np.maximum(x, 0.0, out=x) if relu else self._numpy_activation(x)
             x = x @ layers[i]  # (H * K, B, in) @ (H * K, in, out)
             x += layers[i + 1]
-        out = x[:, 0] if single else x.transpose(1, 0, 2)
-        g = out[..., : self.action_dim]
-        return g, (out[..., self.action_dim] if self.drift else np.zeros(out.shape[:-1]))
+        out = x.reshape(1, rows, -1) if size == 1 else x.transpose(1, 0, 2)
+        d = self.action_dim
+        return (out[..., :d], out[..., d]) if self.drift else (out, None)
 
     def tile(self, constraints: np.ndarray) -> np.ndarray:
         """

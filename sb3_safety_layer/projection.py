@@ -292,15 +292,21 @@ def needs_correction(values: np.ndarray, action: np.ndarray, low: np.ndarray, hi
     :return: the indices of the samples that need a correction, ascending
     """
     if low.ndim == high.ndim == 1 and len(values) == 1:  # one env's step
-        return [] if _feasible(values[0], action[0].tolist(), low.tolist(), high.tolist()) else [0]
-    if low.ndim == high.ndim == 1 and values.size <= _SMALL and action.size <= _SMALL:
+        return [] if feasible_sample(values[0], action[0].tolist(), low.tolist(), high.tolist()) else [0]
+    if low.ndim == high.ndim == 1 and len(values) <= _SMALL:  # a few envs: on Python floats, cheaper than numpy
         lows, highs = low.tolist(), high.tolist()
-        return [i for i in range(len(values)) if not _feasible(values[i], action[i].tolist(), lows, highs)]
+        return [
+            i
+            for i, (vs, a) in enumerate(zip(values.tolist(), action.tolist(), strict=True))
+            if not (
+                max(vs, default=0.0) <= 0.0 and math.isfinite(sum(vs)) and all(map(le, lows, a)) and all(map(le, a, highs))
+            )
+        ]
     safe = ((values <= 0.0) & (values > -np.inf)).all(axis=1) & (action >= low).all(axis=1) & (action <= high).all(axis=1)
     return np.flatnonzero(~safe).tolist()
 
 
-def _feasible(values: np.ndarray, action: list[float], low: list[float], high: list[float]) -> bool:
+def feasible_sample(values: np.ndarray, action: list[float], low: list[float], high: list[float]) -> bool:
     """
     :param values: one sample's constraint values (K,)
     :param action: its action, as Python floats (short lists compare cheaper than numpy's reductions)
@@ -670,10 +676,15 @@ def _correct_sample(
     :param soft_weight: the weight of the L1 penalty of the infeasible case, or None
     :return: the action (d,), the multipliers (K,), whether the problem is infeasible
     """
-    sq_norm = (g * g).sum(axis=1).tolist()
-    if min(sq_norm) > eps:
+    if len(c) <= _SMALL:  # on Python floats, cheaper than numpy's reductions on tiny arrays
+        sq_norms = (g * g).sum(axis=1).tolist()
+        least, most, c_max = min(sq_norms), max(sq_norms), max(map(abs, c.tolist()))
+    else:
+        sq_norm = np.einsum("ij,ij->i", g, g)
+        least, most, c_max = float(sq_norm.min()), float(sq_norm.max()), float(np.abs(c).max())
+    if least > eps:
         # tol · s with a lower bound of s (see qp_correction): max_i |c_i| / ‖g_i‖ >= ‖c‖_∞ / max_i ‖g_i‖
-        scale = 1.0 + max(max(map(abs, mu.tolist())), max(map(abs, c.tolist())) / math.sqrt(max(sq_norm)))
+        scale = 1.0 + max(max(map(abs, mu.tolist())), c_max / math.sqrt(most))
         solved = _nearest(mu, g, -c, low, high, tol * scale)
         if solved is not None:
             return solved[0], np.maximum(solved[1], 0.0), False
@@ -733,15 +744,38 @@ def _qp_single(
     tol: float,
     soft_weight: float | None,
 ) -> Correction:
-    """:func:`qp_correction` of one sample checked by :func:`_is_single` (the same steps, without the batch)."""
-    values = c + g @ mu
-    _check_values(mu, c, g, values)
-    _check_bounds(low, high)
-    low_, high_ = _box(low, high, len(mu))
-    if _feasible(values, mu.tolist(), low_.tolist(), high_.tolist()):
+    """
+    :func:`qp_correction` of one sample checked by :func:`_is_single`: the same steps, without the batch, the tests of
+    the values and the box on Python floats (cheaper than numpy's reductions on tiny arrays).
+    """
+    values = g @ mu
+    values += c
+    vs = values.tolist()
+    finite = math.isfinite(sum(vs))
+    if not finite:
+        _check_values(mu, c, g, values)  # raises, unless only the sum overflowed
+    lows, highs = _bound_lists(low, high, len(mu))
+    mus = mu.tolist()
+    if finite and max(vs) <= 0.0 and all(map(le, lows, mus)) and all(map(le, mus, highs)):
         return Correction(mu.copy(), np.zeros(len(c)), np.array(False))
+    low_, high_ = _box(low, high, len(mu))
     action, multipliers, infeasible = _correct_sample(mu, c, g, values, low_, high_, eps, tol, soft_weight)
-    return Correction(final_check(action, low, high, multipliers), multipliers, np.array(infeasible))
+    executed = action.tolist()
+    if not (math.isfinite(sum(executed)) and math.isfinite(sum(multipliers.tolist()))):
+        final_check(action, low, high, multipliers)  # raises, unless only a sum overflowed
+    elif not (all(map(le, lows, executed)) and all(map(le, executed, highs))):
+        np.maximum(action, low_, out=action)  # daqp meets the bounds to its tolerance only
+        np.minimum(action, high_, out=action)
+    return Correction(action, multipliers, np.array(infeasible))
+
+
+def _bound_lists(low: np.ndarray | None, high: np.ndarray | None, d: int) -> tuple[list[float], list[float]]:
+    """
+    :return: the checked bounds of one sample as Python floats, -inf / +inf where None (see :func:`_check_bounds`)
+    """
+    if not _valid_small_box(low, high):
+        _check_bounds(low, high)
+    return ([-math.inf] * d if low is None else low.tolist()), ([math.inf] * d if high is None else high.tolist())
 
 
 def qp_correction(

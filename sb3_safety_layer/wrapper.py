@@ -89,6 +89,7 @@ class SafetyLayerWrapper(gym.ActionWrapper[Any, np.ndarray, np.ndarray], gym.uti
         gym.ActionWrapper.__init__(self, env)
         model = load_safety_model(safety_model, env, **_source_kwargs(safety_model, pretrain_kwargs, cache_dir))
         self.safety_layer = SafetyLayer(model, _box(env.action_space), mode=mode, margin=margin, soft_weight=soft_weight)
+        self._k = (model.num_constraints,)
         self._obs: np.ndarray | None = None
         self._constraints: np.ndarray | None = None
         self._last_info: dict[str, Any] = {}
@@ -117,14 +118,16 @@ class SafetyLayerWrapper(gym.ActionWrapper[Any, np.ndarray, np.ndarray], gym.uti
         if self._obs is None or self._constraints is None:
             raise RuntimeError("call reset() before step(): the safety layer needs the first constraint values")
         layer = self.safety_layer
-        proposed = layer.check_action(action)
-        executed, (self._last_info,) = layer.correct_batch(self._obs, self._constraints, proposed)
-        return layer.to_space(executed)[0]
+        executed, self._last_info = layer.correct_one(self._obs, self._constraints, layer.check_one(action))
+        return layer.to_space_one(executed)
 
     def _remember(self, obs: Any, info: dict[str, Any], where: str) -> None:
-        """Keep the observation and the constraint values (checked here, where they enter) as a batch of one."""
-        self._obs = checked_observations(obs, where).reshape(1, -1)
-        self._constraints = check_constraint_count(constraint_values(info, where), self.safety_model, where).reshape(1, -1)
+        """Keep the observation (float64, a batch of one) and the constraint values, checked here, where they enter."""
+        self._obs = checked_observations(obs, where).astype(np.float64).reshape(1, -1)
+        values = info.get(CONSTRAINT_VALUES)
+        if not (type(values) is np.ndarray and values.dtype == np.float64 and values.shape == self._k and all_finite(values)):
+            values = check_constraint_count(constraint_values(info, where), self.safety_model, where)  # or say what is wrong
+        self._constraints = values
 
 
 def _source_kwargs(

@@ -7,8 +7,8 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
 from sb3_safety_layer import projection
-from sb3_safety_layer.active_set import one_row, solve_batch
-from sb3_safety_layer.projection import qp_correction
+from sb3_safety_layer.active_set import one_row, one_row_sample, solve_batch, solve_one, solve_samples
+from sb3_safety_layer.projection import needs_correction, qp_correction
 
 PROPERTY = settings(derandomize=True, max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 GRADIENT = st.one_of(st.just(0.0), st.floats(0.05, 2.0), st.floats(-2.0, -0.05))
@@ -141,3 +141,47 @@ def test_non_finite_rows_raise_where_a_correction_needs_them(mode: str):
     batch["offset"][1, 0] = np.nan
     with pytest.raises(ValueError, match="not finite"):
         solve_batch(**batch, mode=mode)
+
+
+@PROPERTY
+@given(batches())
+def test_the_closed_form_of_one_sample_is_exact(batch: dict[str, np.ndarray]):
+    """one_row_sample (Python floats): where it settles a sample, daqp's point, inside the box, the values at it; where
+    one_row settles it too, the same point and row."""
+    mu, offset, g, low, high = batch["mu"], batch["offset"], batch["g"], batch["low"], batch["high"]
+    values = offset + (g @ mu[:, :, None])[:, :, 0]
+    action, rows, _, settled = one_row(mu, offset, g, values, low, high)
+    for i in needs_correction(values, mu, low, high):
+        found = one_row_sample(
+            mu[i].tolist(), offset[i].tolist(), g[i].tolist(), values[i].tolist(), low.tolist(), high.tolist()
+        )
+        if found is None:
+            continue
+        point = np.array(found[0])
+        reference = qp_correction(mu[i], offset[i], g[i], low, high)
+        np.testing.assert_allclose(point, reference.action, atol=1e-7)
+        assert not reference.infeasible and np.all(point >= low) and np.all(point <= high)
+        np.testing.assert_allclose(found[2], offset[i] + g[i] @ point, atol=1e-12)
+        if settled[i]:
+            np.testing.assert_allclose(point, action[i], atol=1e-12)
+            assert rows[i, found[1]]
+
+
+@PROPERTY
+@given(batches(), st.sampled_from([None, 1.0]))
+def test_one_sample_and_the_needed_samples_give_daqps_points(batch: dict[str, np.ndarray], soft_weight: float | None):
+    """solve_one (the single-env step) and solve_samples (the VecEnv step) return qp_correction's points."""
+    mu, offset, g, low, high = batch["mu"], batch["offset"], batch["g"], batch["low"], batch["high"]
+    values = offset + (g @ mu[:, :, None])[:, :, 0]
+    todo = needs_correction(values, mu, low, high)
+    if not todo:
+        return
+    actions, after, counts, flags = solve_samples(mu, offset, g, values, todo, low, high, soft_weight=soft_weight)
+    for j, i in enumerate(todo):
+        reference = qp_correction(mu[i], offset[i], g[i], low, high, soft_weight=soft_weight)
+        one, one_after, count, flag = solve_one(mu[i], offset[i], g[i], values[i], low, high, soft_weight=soft_weight)
+        for action, values_after in ((actions[j], after[j]), (one, one_after)):
+            np.testing.assert_allclose(action, reference.action, atol=1e-7)
+            np.testing.assert_allclose(values_after, offset[i] + g[i] @ action, atol=1e-12)
+            assert np.all(action >= low) and np.all(action <= high)
+        assert flag == flags[j] == bool(reference.infeasible) and count >= 0 and counts[j] >= 0

@@ -337,3 +337,34 @@ def test_a_non_finite_observation_raises(echo) -> None:
     venv = DummyVecEnv([lambda: nan_obs])
     with pytest.raises(ValueError, match="observation that came with the reset info is not finite"):
         SafetyLayerVecEnvWrapper(venv, env.safety_model).reset()
+
+
+@pytest.mark.parametrize("mode, soft_weight", [("qp", None), ("qp", 1.0), ("dalal", None)])
+def test_one_envs_step_is_the_batch_of_ones(mode: str, soft_weight: float | None) -> None:
+    """correct_one (the single-env wrapper's step) returns correct_batch's action and infos for a batch of one: random
+    large models, margins and proposals, drift and horizon, many of them outside the box or infeasible."""
+    box = spaces.Box(-1.0, 1.0, (3,), np.float32)
+    rng = np.random.default_rng(1)
+    for seed in range(12):
+        th.manual_seed(seed)
+        model = SafetySignalModel(
+            spaces.Box(-1.0, 1.0, (4,), np.float32), box, 2, net_arch=(8,), drift=seed % 2 == 0, horizon=1 + seed % 3
+        )
+        with th.no_grad():
+            for parameter in model.parameters():
+                parameter.mul_(3.0)
+        model.invalidate_cache()
+        model.margin = rng.uniform(0.0, 0.2, model.num_outputs)
+        layer = wrapper.SafetyLayer(model, box, mode=mode, soft_weight=soft_weight)
+        for _ in range(20):
+            obs, c = rng.uniform(-1, 1, (1, 4)), rng.uniform(-1, 0.2, 2)
+            proposed = layer.check_one(rng.uniform(-1.5, 1.5, 3))
+            executed, info = layer.correct_one(obs, c, proposed)
+            batch_executed, (batch_info,) = layer.correct_batch(obs, c[None], proposed[None])
+            np.testing.assert_allclose(executed, batch_executed[0], atol=1e-7)
+            assert np.all(np.abs(executed) <= 1.0) and sorted(info) == sorted(batch_info)
+            for key in ("safety_intervened", "safety_infeasible"):
+                assert info[key] == batch_info[key]
+            np.testing.assert_allclose(
+                info["safety_predicted_constraint_values"], batch_info["safety_predicted_constraint_values"], atol=1e-7
+            )
