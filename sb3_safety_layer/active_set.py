@@ -19,7 +19,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from sb3_safety_layer.projection import EPS, all_finite, dalal_flat, final_check, needs_correction, solve_each
+from sb3_safety_layer.projection import EPS, all_finite, dalal_flat, final_check, needs_correction, solve_each, solve_sample
 
 # Working-set changes per sample before daqp takes over (each adds or drops one row).
 _MAX_CHANGES = 12
@@ -34,6 +34,13 @@ _CLOSED_MIN, _SEARCH_MIN = 3, 8
 # The layer's own steps (solve_one, solve_samples below _CLOSED_MIN): a sample with at most this many entries in g
 # takes the closed form on Python floats first (:func:`one_row_sample`, cheaper than daqp's call there).
 _SMALL_ROWS = 48
+# From _CLOSED_MIN to below this many samples, the layer's VecEnv step takes that closed form one sample at a time
+# (fewer numpy calls than one_row's for the batch), daqp for the samples it leaves (the search needs _SEARCH_MIN).
+_ONE_BY_ONE = 6
+_NOT_FINITE = (
+    "the linearised constraints are not finite (NaN or inf in the offsets or gradients: check the observations, "
+    "the constraint values and the safety-signal model)"
+)
 
 
 class ActiveSet(NamedTuple):
@@ -384,17 +391,48 @@ def solve_one(
         whether it is infeasible
     :raises ValueError: the rows are not finite
     """
-    vs = values.tolist()
-    if mode == "qp" and g.size <= _SMALL_ROWS and math.isfinite(sum(vs)):
-        found = one_row_sample(mu.tolist(), offset.tolist(), g.tolist(), vs, low.tolist(), high.tolist())
-        if found is not None:
-            return np.array(found[0]), np.array(found[2]), 1, False
+    if mode == "qp":
+        closed = _closed_form_one(mu, offset, g, values, low.tolist(), high.tolist()) if g.size <= _SMALL_ROWS else None
+        return closed or _by_daqp_one(mu, offset, g, values, low, high, soft_weight)
     action, rows, _, infeasible, _ = solve_needed(
         mu[None], offset[None], g[None], values[None], low, high, mode, soft_weight, True
     )
     after = g @ action[0]
     after += offset
     return action[0], after, rows[0].tolist().count(True), bool(infeasible[0])
+
+
+def _closed_form_one(
+    mu: np.ndarray, offset: np.ndarray, g: np.ndarray, values: np.ndarray, low: list[float], high: list[float]
+) -> tuple[np.ndarray, np.ndarray, int, bool] | None:
+    """:return: :func:`one_row_sample`'s answer in :func:`solve_one`'s form, or None (not settled, or rows not finite)"""
+    vs = values.tolist()
+    if not math.isfinite(sum(vs)):
+        return None
+    found = one_row_sample(mu.tolist(), offset.tolist(), g.tolist(), vs, low, high)
+    return None if found is None else (np.array(found[0]), np.array(found[2]), 1, False)
+
+
+def _by_daqp_one(
+    mu: np.ndarray,
+    offset: np.ndarray,
+    g: np.ndarray,
+    values: np.ndarray,
+    low: np.ndarray,
+    high: np.ndarray,
+    soft_weight: float | None,
+) -> tuple[np.ndarray, np.ndarray, int, bool]:
+    """
+    :return: one sample's action by daqp (finite, inside the box), the rows' values there, its number of rows with a
+        positive multiplier and its infeasibility flag
+    :raises ValueError: the rows are not finite
+    """
+    if not all_finite(values):
+        raise ValueError(_NOT_FINITE)
+    action, multipliers, infeasible = solve_sample(mu, offset, g, values, low, high, soft_weight=soft_weight)
+    after = g @ action
+    after += offset
+    return action, after, sum(m > 0.0 for m in multipliers.tolist()), bool(infeasible)
 
 
 def solve_samples(
@@ -426,6 +464,22 @@ def solve_samples(
         rows and their infeasibility flags
     :raises ValueError: the rows of a sample are not finite
     """
+    if mode == "qp" and len(todo) < _CLOSED_MIN:  # a handful: daqp, one by one
+        solved = [_by_daqp_one(mu[i], offset[i], g[i], values[i], low, high, soft_weight) for i in todo]
+    elif mode == "qp" and len(todo) < _ONE_BY_ONE and g[0].size <= _SMALL_ROWS:  # the closed form, one by one
+        if not all_finite(values[todo]):
+            raise ValueError(_NOT_FINITE)
+        lows, highs = low.tolist(), high.tolist()
+        solved = [
+            _closed_form_one(mu[i], offset[i], g[i], values[i], lows, highs)
+            or _by_daqp_one(mu[i], offset[i], g[i], values[i], low, high, soft_weight)
+            for i in todo
+        ]
+    else:
+        solved = []
+    if solved:
+        action, after, counts, flags = zip(*solved, strict=True)
+        return np.array(action), np.array(after), list(counts), list(flags)
     index = np.array(todo)
     sub = offset[index], g[index]
     action, rows, _, infeasible, _ = solve_needed(mu[index], *sub, values[index], low, high, mode, soft_weight, True)
@@ -508,10 +562,7 @@ def solve_needed(
     :raises ValueError: the rows are not finite
     """
     if not all_finite(values):
-        raise ValueError(
-            "the linearised constraints are not finite (NaN or inf in the offsets or gradients: check the observations, "
-            "the constraint values and the safety-signal model)"
-        )
+        raise ValueError(_NOT_FINITE)
     if mode == "dalal":
         action, multipliers, infeasible = dalal_flat(mu, g, values)
         rows, fixed, calls = multipliers > 0, (action < low) | (action > high), 0

@@ -15,7 +15,7 @@ import pkgutil
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import gymnasium as gym
 import numpy as np
@@ -59,6 +59,28 @@ def check_margin(margin: float | Sequence[float], model: SafetySignalModel) -> n
     if values.size == rows:
         return values
     raise ValueError(f"margin must be a float, K = {k} values or H * K = {rows} values, got {values.size} values")
+
+
+class LayerStep(NamedTuple):
+    """
+    One step of the layer for a batch, what its infos report.
+
+    :param proposed: the proposed actions (B, d), float64
+    :param executed: the executed actions (B, d), float64, finite and inside the box
+    :param predicted: the model's prediction of the next constraint values at the executed actions (B, K)
+    :param corrected: the samples that needed a correction
+    :param counts: their numbers of active rows
+    :param flags: their infeasibility flags
+    :param seconds: each sample's share of the correction's time
+    """
+
+    proposed: np.ndarray
+    executed: np.ndarray
+    predicted: np.ndarray
+    corrected: list[int]
+    counts: list[int]
+    flags: list[bool]
+    seconds: float
 
 
 class SafetyLayer:
@@ -236,6 +258,18 @@ class SafetyLayer:
         :param proposed: checked proposed actions (B, d), float64
         :return: the executed actions (B, d), float64, finite and inside the box, and each sample's info entries
         """
+        step = self.step_batch(obs, constraints, proposed)
+        return step.executed, self.infos(step)
+
+    def step_batch(self, obs: np.ndarray, constraints: np.ndarray, proposed: np.ndarray) -> LayerStep:
+        """
+        :meth:`correct_batch` without building the infos (the VecEnv wrapper writes them into the envs' own).
+
+        :param obs: observations (B, obs_dim)
+        :param constraints: constraint values (B, K)
+        :param proposed: checked proposed actions (B, d), float64
+        :return: the step: the executed actions (B, d), float64, finite and inside the box, and what the infos report
+        """
         offset, g = self.linearised(obs, constraints)
         start = time.perf_counter()
         values = offset + (g @ proposed[:, :, None])[:, :, 0]
@@ -248,8 +282,42 @@ class SafetyLayer:
             )
             index = np.array(todo)
             executed[index], values[index] = action, after
-        share = (time.perf_counter() - start) / len(proposed)
-        return executed, self._infos(proposed, executed, values, todo, counts, flags, share)
+        k = self.model.num_constraints  # the next step's prediction: the first K outputs
+        predicted = values[:, :k] - self.margin[:k]
+        return LayerStep(proposed, executed, predicted, todo, counts, flags, (time.perf_counter() - start) / len(proposed))
+
+    def infos(self, step: LayerStep) -> list[dict[str, Any]]:
+        """
+        :param step: a step of :meth:`step_batch`
+        :return: each sample's info entries (views into the batch's arrays; scalars only computed where corrected)
+        """
+        infos: list[dict[str, Any]] = [{} for _ in range(len(step.executed))]
+        self.write_infos(step, infos)
+        return infos
+
+    def write_infos(self, step: LayerStep, infos: list[dict[str, Any]]) -> None:
+        """
+        Write a step's :data:`~sb3_safety_layer.info_keys.LAYER_KEYS` into each sample's info dict.
+
+        :param step: a step of :meth:`step_batch`
+        :param infos: one dict per sample (the envs' own infos, or new ones)
+        """
+        share = step.seconds
+        for info, mu, a, prediction in zip(infos, step.proposed, step.executed, step.predicted, strict=True):
+            info[ACTION_PROPOSED] = mu
+            info[ACTION_EXECUTED] = a
+            info[SAFETY_INTERVENED] = False
+            info[SAFETY_CORRECTION_NORM] = 0.0
+            info[SAFETY_ACTIVE_CONSTRAINTS] = 0
+            info[SAFETY_INFEASIBLE] = False
+            info[SAFETY_PREDICTED_CONSTRAINT_VALUES] = prediction
+            info[SAFETY_SOLVE_TIME] = share
+        for i, count, flag in zip(step.corrected, step.counts, step.flags, strict=True):
+            distance, info = math.dist(step.executed[i].tolist(), step.proposed[i].tolist()), infos[i]
+            info[SAFETY_INTERVENED] = distance > 1e-9
+            info[SAFETY_CORRECTION_NORM] = distance
+            info[SAFETY_ACTIVE_CONSTRAINTS] = count
+            info[SAFETY_INFEASIBLE] = flag
 
     def linearised(self, obs: np.ndarray, constraints: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """
@@ -263,44 +331,6 @@ class SafetyLayer:
         if h is not None:
             offset += h
         return offset, g
-
-    def _infos(
-        self,
-        proposed: np.ndarray,
-        executed: np.ndarray,
-        values: np.ndarray,
-        corrected: list[int],
-        counts: list[int],
-        flags: list[bool],
-        share: float,
-    ) -> list[dict[str, Any]]:
-        """
-        :param proposed: the proposed actions (B, d)
-        :param executed: the executed ones (B, d)
-        :param values: the rows' values at the executed actions (B, R)
-        :param corrected: the samples that needed a correction
-        :param counts: their numbers of active rows
-        :param flags: their infeasibility flags
-        :param share: each sample's share of the solve time
-        :return: each sample's info entries (views into the batch's arrays; scalars only computed where corrected)
-        """
-        k = self.model.num_constraints  # the next step's prediction: the first K outputs
-        predicted, info = values[:, :k] - self.margin[:k], self._info
-        infos = [
-            info(mu, a, prediction, 0.0, 0, False, share)
-            for mu, a, prediction in zip(proposed, executed, predicted, strict=True)
-        ]
-        for i, count, flag in zip(corrected, counts, flags, strict=True):
-            infos[i] = info(
-                proposed[i],
-                executed[i],
-                predicted[i],
-                math.dist(executed[i].tolist(), proposed[i].tolist()),
-                count,
-                flag,
-                share,
-            )
-        return infos
 
     @staticmethod
     def _info(

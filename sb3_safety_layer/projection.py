@@ -760,13 +760,51 @@ def _qp_single(
         return Correction(mu.copy(), np.zeros(len(c)), np.array(False))
     low_, high_ = _box(low, high, len(mu))
     action, multipliers, infeasible = _correct_sample(mu, c, g, values, low_, high_, eps, tol, soft_weight)
+    return Correction(_final_check_one(action, multipliers, low_, high_, lows, highs), multipliers, np.array(infeasible))
+
+
+def solve_sample(
+    mu: np.ndarray,
+    c: np.ndarray,
+    g: np.ndarray,
+    values: np.ndarray,
+    low: np.ndarray,
+    high: np.ndarray,
+    eps: float = EPS,
+    tol: float = TOL,
+    soft_weight: float | None = None,
+) -> tuple[np.ndarray, np.ndarray, bool]:
+    """
+    The exact QP of one checked sample that needs a correction, on daqp, with the final check: :func:`solve_each`
+    for one sample, without the batch (the layer's few corrections of a step).
+
+    :param mu: the action (d,), float64, finite
+    :param c: the constraint values (K,)
+    :param g: the gradients (K, d)
+    :param values: ``c + g mu`` (K,), finite
+    :param low: the lower bound (d,), -inf where unbounded
+    :param high: the upper bound (d,), +inf where unbounded
+    :param eps: the degeneracy threshold on ``g_iᵀg_i``
+    :param tol: the relative feasibility tolerance
+    :param soft_weight: the L1 weight of the infeasible case, or None for the least largest violation
+    :return: the action (d,), finite and inside the box, the multipliers (K,) and whether the problem is infeasible
+    :raises ValueError: a NaN or inf in the answer (float64 overflow of extreme inputs)
+    """
+    action, multipliers, infeasible = _correct_sample(mu, c, g, values, low, high, eps, tol, soft_weight)
+    return _final_check_one(action, multipliers, low, high, low.tolist(), high.tolist()), multipliers, infeasible
+
+
+def _final_check_one(
+    action: np.ndarray, multipliers: np.ndarray, low: np.ndarray, high: np.ndarray, lows: list[float], highs: list[float]
+) -> np.ndarray:
+    """:func:`final_check` of one sample (d,), tested on Python floats, clipped only where daqp left the box"""
     executed = action.tolist()
     if not (math.isfinite(sum(executed)) and math.isfinite(sum(multipliers.tolist()))):
         final_check(action, low, high, multipliers)  # raises, unless only a sum overflowed
     elif not (all(map(le, lows, executed)) and all(map(le, executed, highs))):
-        np.maximum(action, low_, out=action)  # daqp meets the bounds to its tolerance only
-        np.minimum(action, high_, out=action)
-    return Correction(action, multipliers, np.array(infeasible))
+        np.maximum(action, low, out=action)  # daqp meets the bounds to its tolerance only
+        np.minimum(action, high, out=action)
+    return action
 
 
 def _bound_lists(low: np.ndarray | None, high: np.ndarray | None, d: int) -> tuple[list[float], list[float]]:

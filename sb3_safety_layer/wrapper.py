@@ -21,7 +21,7 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnvStepReturn
 
 from sb3_safety_layer.info_keys import CONSTRAINT_VALUES
 from sb3_safety_layer.infos import constraint_values
-from sb3_safety_layer.layer import MODEL_SOURCES, MODES, SafetyLayer, load_safety_model
+from sb3_safety_layer.layer import MODEL_SOURCES, MODES, LayerStep, SafetyLayer, load_safety_model
 from sb3_safety_layer.model import SafetySignalModel
 from sb3_safety_layer.projection import all_finite
 
@@ -123,7 +123,10 @@ class SafetyLayerWrapper(gym.ActionWrapper[Any, np.ndarray, np.ndarray], gym.uti
 
     def _remember(self, obs: Any, info: dict[str, Any], where: str) -> None:
         """Keep the observation (float64, a batch of one) and the constraint values, checked here, where they enter."""
-        self._obs = checked_observations(obs, where).astype(np.float64).reshape(1, -1)
+        observation = obs if type(obs) is np.ndarray and obs.dtype == np.float32 else np.asarray(obs, dtype=np.float32)
+        self._obs = observation.astype(np.float64).reshape(1, -1)  # the model reads float32 observations, as float64
+        if not all_finite(self._obs):
+            checked_observations(obs, where)  # raises
         values = info.get(CONSTRAINT_VALUES)
         if not (type(values) is np.ndarray and values.dtype == np.float64 and values.shape == self._k and all_finite(values)):
             values = check_constraint_count(constraint_values(info, where), self.safety_model, where)  # or say what is wrong
@@ -205,7 +208,7 @@ class SafetyLayerVecEnvWrapper(VecEnvWrapper):
         self.safety_layer = SafetyLayer(model, _box(venv.action_space), mode=mode, margin=margin, soft_weight=soft_weight)
         self._obs: np.ndarray | None = None
         self._constraints = np.zeros((self.num_envs, model.num_constraints))
-        self._infos: list[dict[str, Any]] = []
+        self._step: LayerStep | None = None
 
     def reset(self) -> Any:
         obs = self.venv.reset()
@@ -218,14 +221,15 @@ class SafetyLayerVecEnvWrapper(VecEnvWrapper):
             raise RuntimeError("call reset() before step(): the safety layer needs the first constraint values")
         layer = self.safety_layer
         proposed = layer.check_action(actions, (self.num_envs,))
-        executed, self._infos = layer.correct_batch(self._obs, self._constraints, proposed)
-        self.venv.step_async(layer.to_space(executed))
+        self._step = layer.step_batch(self._obs, self._constraints, proposed)
+        self.venv.step_async(layer.to_space(self._step.executed))
 
     def step_wait(self) -> VecEnvStepReturn:
         obs, rewards, dones, infos = self.venv.step_wait()
         self._obs = checked_observations(obs, "step info")
-        for info, extra in zip(infos, self._infos, strict=True):
-            info.update(extra)
+        if self._step is None:
+            raise RuntimeError("call step_async() before step_wait()")
+        self.safety_layer.write_infos(self._step, infos)
         reset_infos = self.venv.reset_infos
         self._remember(
             [reset_infos[i] if done else info for i, (done, info) in enumerate(zip(dones.tolist(), infos, strict=True))],
