@@ -11,7 +11,7 @@ from __future__ import annotations
 import importlib
 from typing import TYPE_CHECKING, Any
 
-from sb3_safety_layer import envs  # noqa: F401  (registers the envs)
+import sb3_safety_layer.envs as envs  # noqa: F401  (registers the envs; a missing envs package says so, not "circular import")
 from sb3_safety_layer.version import __version__
 
 if TYPE_CHECKING:
