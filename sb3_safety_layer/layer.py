@@ -88,9 +88,10 @@ class SafetyLayer:
     The action correction shared by both wrappers: ``a* = argmin ½‖a − μ(s)‖²`` subject to the linearised
     constraints ``c_i(s) + h_i(s) + g_i(s)ᵀ a <= -margin`` (Eq. (4)-(6) of Dalal et al. 2018), and the action box.
 
-    A batch of envs is one array operation: one model pass, one feasibility test, the closed form of one active row
-    for all the samples that need a correction, daqp for those it cannot answer
-    (:func:`~sb3_safety_layer.active_set.solve_batch`).
+    A batch of envs is one array operation (:meth:`step_batch`): one model pass, one feasibility test, then only the
+    samples that need a correction go to :func:`~sb3_safety_layer.active_set.solve_samples` (a handful to daqp, more
+    to the closed form of one active row). One env's step (:meth:`correct_one`) answers the common case on the spot
+    and corrects with :func:`~sb3_safety_layer.active_set.solve_one` (that closed form on Python floats, else daqp).
 
     >>> import numpy as np
     >>> from gymnasium import spaces
