@@ -292,15 +292,21 @@ def needs_correction(values: np.ndarray, action: np.ndarray, low: np.ndarray, hi
     :return: the indices of the samples that need a correction, ascending
     """
     if low.ndim == high.ndim == 1 and len(values) == 1:  # one env's step
-        return [] if _feasible(values[0], action[0].tolist(), low.tolist(), high.tolist()) else [0]
-    if low.ndim == high.ndim == 1 and values.size <= _SMALL and action.size <= _SMALL:
+        return [] if feasible_sample(values[0], action[0].tolist(), low.tolist(), high.tolist()) else [0]
+    if low.ndim == high.ndim == 1 and len(values) <= _SMALL:  # a few envs: on Python floats, cheaper than numpy
         lows, highs = low.tolist(), high.tolist()
-        return [i for i in range(len(values)) if not _feasible(values[i], action[i].tolist(), lows, highs)]
+        return [
+            i
+            for i, (vs, a) in enumerate(zip(values.tolist(), action.tolist(), strict=True))
+            if not (
+                max(vs, default=0.0) <= 0.0 and math.isfinite(sum(vs)) and all(map(le, lows, a)) and all(map(le, a, highs))
+            )
+        ]
     safe = ((values <= 0.0) & (values > -np.inf)).all(axis=1) & (action >= low).all(axis=1) & (action <= high).all(axis=1)
     return np.flatnonzero(~safe).tolist()
 
 
-def _feasible(values: np.ndarray, action: list[float], low: list[float], high: list[float]) -> bool:
+def feasible_sample(values: np.ndarray, action: list[float], low: list[float], high: list[float]) -> bool:
     """
     :param values: one sample's constraint values (K,)
     :param action: its action, as Python floats (short lists compare cheaper than numpy's reductions)
@@ -670,10 +676,15 @@ def _correct_sample(
     :param soft_weight: the weight of the L1 penalty of the infeasible case, or None
     :return: the action (d,), the multipliers (K,), whether the problem is infeasible
     """
-    sq_norm = (g * g).sum(axis=1).tolist()
-    if min(sq_norm) > eps:
+    if len(c) <= _SMALL:  # on Python floats, cheaper than numpy's reductions on tiny arrays
+        sq_norms = (g * g).sum(axis=1).tolist()
+        least, most, c_max = min(sq_norms), max(sq_norms), max(map(abs, c.tolist()))
+    else:
+        sq_norm = np.einsum("ij,ij->i", g, g)
+        least, most, c_max = float(sq_norm.min()), float(sq_norm.max()), float(np.abs(c).max())
+    if least > eps:
         # tol · s with a lower bound of s (see qp_correction): max_i |c_i| / ‖g_i‖ >= ‖c‖_∞ / max_i ‖g_i‖
-        scale = 1.0 + max(max(map(abs, mu.tolist())), max(map(abs, c.tolist())) / math.sqrt(max(sq_norm)))
+        scale = 1.0 + max(max(map(abs, mu.tolist())), c_max / math.sqrt(most))
         solved = _nearest(mu, g, -c, low, high, tol * scale)
         if solved is not None:
             return solved[0], np.maximum(solved[1], 0.0), False
@@ -733,15 +744,76 @@ def _qp_single(
     tol: float,
     soft_weight: float | None,
 ) -> Correction:
-    """:func:`qp_correction` of one sample checked by :func:`_is_single` (the same steps, without the batch)."""
-    values = c + g @ mu
-    _check_values(mu, c, g, values)
-    _check_bounds(low, high)
-    low_, high_ = _box(low, high, len(mu))
-    if _feasible(values, mu.tolist(), low_.tolist(), high_.tolist()):
+    """
+    :func:`qp_correction` of one sample checked by :func:`_is_single`: the same steps, without the batch, the tests of
+    the values and the box on Python floats (cheaper than numpy's reductions on tiny arrays).
+    """
+    values = g @ mu
+    values += c
+    vs = values.tolist()
+    finite = math.isfinite(sum(vs))
+    if not finite:
+        _check_values(mu, c, g, values)  # raises, unless only the sum overflowed
+    lows, highs = _bound_lists(low, high, len(mu))
+    mus = mu.tolist()
+    if finite and max(vs) <= 0.0 and all(map(le, lows, mus)) and all(map(le, mus, highs)):
         return Correction(mu.copy(), np.zeros(len(c)), np.array(False))
+    low_, high_ = _box(low, high, len(mu))
     action, multipliers, infeasible = _correct_sample(mu, c, g, values, low_, high_, eps, tol, soft_weight)
-    return Correction(final_check(action, low, high, multipliers), multipliers, np.array(infeasible))
+    return Correction(_final_check_one(action, multipliers, low_, high_, lows, highs), multipliers, np.array(infeasible))
+
+
+def solve_sample(
+    mu: np.ndarray,
+    c: np.ndarray,
+    g: np.ndarray,
+    values: np.ndarray,
+    low: np.ndarray,
+    high: np.ndarray,
+    eps: float = EPS,
+    tol: float = TOL,
+    soft_weight: float | None = None,
+) -> tuple[np.ndarray, np.ndarray, bool]:
+    """
+    The exact QP of one checked sample that needs a correction, on daqp, with the final check: :func:`solve_each`
+    for one sample, without the batch (the layer's few corrections of a step).
+
+    :param mu: the action (d,), float64, finite
+    :param c: the constraint values (K,)
+    :param g: the gradients (K, d)
+    :param values: ``c + g mu`` (K,), finite
+    :param low: the lower bound (d,), -inf where unbounded
+    :param high: the upper bound (d,), +inf where unbounded
+    :param eps: the degeneracy threshold on ``g_iᵀg_i``
+    :param tol: the relative feasibility tolerance
+    :param soft_weight: the L1 weight of the infeasible case, or None for the least largest violation
+    :return: the action (d,), finite and inside the box, the multipliers (K,) and whether the problem is infeasible
+    :raises ValueError: a NaN or inf in the answer (float64 overflow of extreme inputs)
+    """
+    action, multipliers, infeasible = _correct_sample(mu, c, g, values, low, high, eps, tol, soft_weight)
+    return _final_check_one(action, multipliers, low, high, low.tolist(), high.tolist()), multipliers, infeasible
+
+
+def _final_check_one(
+    action: np.ndarray, multipliers: np.ndarray, low: np.ndarray, high: np.ndarray, lows: list[float], highs: list[float]
+) -> np.ndarray:
+    """:func:`final_check` of one sample (d,), tested on Python floats, clipped only where daqp left the box"""
+    executed = action.tolist()
+    if not (math.isfinite(sum(executed)) and math.isfinite(sum(multipliers.tolist()))):
+        final_check(action, low, high, multipliers)  # raises, unless only a sum overflowed
+    elif not (all(map(le, lows, executed)) and all(map(le, executed, highs))):
+        np.maximum(action, low, out=action)  # daqp meets the bounds to its tolerance only
+        np.minimum(action, high, out=action)
+    return action
+
+
+def _bound_lists(low: np.ndarray | None, high: np.ndarray | None, d: int) -> tuple[list[float], list[float]]:
+    """
+    :return: the checked bounds of one sample as Python floats, -inf / +inf where None (see :func:`_check_bounds`)
+    """
+    if not _valid_small_box(low, high):
+        _check_bounds(low, high)
+    return ([-math.inf] * d if low is None else low.tolist()), ([math.inf] * d if high is None else high.tolist())
 
 
 def qp_correction(
