@@ -134,6 +134,10 @@ def exceedance_bound(count: int, n: int, rate: float) -> float:
     return math.exp(-n * kl)
 
 
+#: The default bound of :class:`MarginTrigger` in the refit (chosen on the Hopper test bed: docs/VELOCITY.md)
+TRIGGER_ALPHA = 1e-4
+
+
 class MarginTrigger:
     """
     A sequential test of the margin on the newest transitions: does some constraint's residual exceed its margin more

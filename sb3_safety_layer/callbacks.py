@@ -37,7 +37,7 @@ import torch as th
 from stable_baselines3.common.callbacks import BaseCallback, EvalCallback
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecEnvWrapper
 
-from sb3_safety_layer.calibration import MARGIN_LEVEL, MarginTrigger, calibrate_margin, check_level
+from sb3_safety_layer.calibration import MARGIN_LEVEL, TRIGGER_ALPHA, MarginTrigger, calibrate_margin, check_level
 from sb3_safety_layer.data import Transitions
 from sb3_safety_layer.info_keys import (
     ACTION_EXECUTED,
@@ -834,7 +834,8 @@ class SafetyModelRefitCallback(BaseCallback):
     :param margin_level: level of the margin; None: the model's own (``margin_level``), else :data:`MARGIN_LEVEL`
     :param margin_near: None: the margin covers all held-out transitions; a share in (0, 1]: those nearest the limit
         (see :func:`~sb3_safety_layer.calibration.calibrate_margin`)
-    :param trigger_alpha: None: refit by the period only; else the bound of :class:`MarginTrigger` that fires a refit
+    :param trigger_alpha: the bound of :class:`~sb3_safety_layer.calibration.MarginTrigger` that fires a refit (default
+        :data:`~sb3_safety_layer.calibration.TRIGGER_ALPHA`); None: refit by the period only, as before issue 22
     :param trigger_window: the newest transitions the trigger tests
     :param min_refit_gap: the fewest env steps from one refit to a triggered one
     :param seed: seed of the splits and batches
@@ -852,7 +853,7 @@ class SafetyModelRefitCallback(BaseCallback):
         test_fraction: float = 0.2,
         margin_level: float | None = None,
         margin_near: float | None = None,
-        trigger_alpha: float | None = None,
+        trigger_alpha: float | None = TRIGGER_ALPHA,
         trigger_window: int = 2_000,
         min_refit_gap: int = 2_000,
         seed: int = 0,

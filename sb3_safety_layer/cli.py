@@ -47,6 +47,11 @@ class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
 # ---------------------------------------------------------------------------------------------------------
 
 
+def _float_or_none(text: str) -> float | None:
+    """:return: the number, or None for ``none``"""
+    return None if text.lower() == "none" else float(text)
+
+
 def _add_executor_flags(sub: argparse.ArgumentParser) -> None:
     """Where a grid's runs train: ``--n-jobs`` local processes or a Ray cluster (``--ray-address``)."""
     sub.add_argument("--n-jobs", type=int, default=1, help="runs in parallel on this machine")
@@ -418,10 +423,11 @@ def _velocity_flags(sub: argparse.ArgumentParser) -> None:
     _add_executor_flags(sub)
     sub.add_argument(
         "--refit-trigger",
-        type=float,
+        type=_float_or_none,
         default=defaults["refit_trigger"],
         metavar="ALPHA",
-        help="also refit when the newest residuals exceed the margin this unlikely under its level (e.g. 1e-4)",
+        help="also refit when the newest residuals exceed the margin this unlikely under its level; 'none': by the "
+        "period only",
     )
     sub.add_argument(
         "--margin-near",

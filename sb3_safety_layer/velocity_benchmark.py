@@ -34,6 +34,7 @@ from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.noise import NormalActionNoise
 
 from sb3_safety_layer.buffers import ExecutedActionReplayBuffer
+from sb3_safety_layer.calibration import TRIGGER_ALPHA
 from sb3_safety_layer.callbacks import SafetyMetricsCallback, SafetyModelRefitCallback
 from sb3_safety_layer.constraints import make_constrained_env
 from sb3_safety_layer.experiments import Executor, LocalExecutor, make_executor
@@ -76,7 +77,8 @@ class BenchmarkRun:
     :param pretrain_steps: random-action samples of the layer's pre-training
     :param refit_freq: env steps between refits of the layer's model (0: no refit)
     :param refit_min_samples: transitions needed before the first refit
-    :param refit_trigger: None: refits by the period only; else the bound at which the margin's test fires a refit
+    :param refit_trigger: the bound at which the margin's test fires a refit (default ``TRIGGER_ALPHA``); None: refits
+        by the period only
         between the periods (``trigger_alpha`` of :class:`~sb3_safety_layer.callbacks.SafetyModelRefitCallback`)
     :param margin_near: None: the refits calibrate the margin on all held-out transitions; else on this share nearest
         the limit
@@ -95,7 +97,7 @@ class BenchmarkRun:
     pretrain_steps: int = 50_000
     refit_freq: int = 10_000
     refit_min_samples: int = 1_000
-    refit_trigger: float | None = None
+    refit_trigger: float | None = TRIGGER_ALPHA
     margin_near: float | None = None
     constraint_fn: str | None = None
 

@@ -5,6 +5,7 @@ import pytest
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 from sb3_safety_layer import SafetySignalModel
+from sb3_safety_layer.calibration import TRIGGER_ALPHA
 from sb3_safety_layer.cli import main
 from sb3_safety_layer.velocity_benchmark import summary_table
 
@@ -24,6 +25,7 @@ def test_velocity_command_runs_resumes_and_writes_its_files(tmp_path, capsys):
     assert folders == expected
     layer = json.loads((out / expected[0] / "result.json").read_text())
     assert layer["steps"] == 600 and 0.0 <= layer["over_limit_share"] <= 1.0 and len(layer["pretrain_margin"]) == 1
+    assert layer["refit_trigger"] == TRIGGER_ALPHA and layer["margin_near"] is None  # the defaults
     assert 0 <= layer["infeasible_cost"] <= layer["cumulative_cost"]
     assert len(layer["refits"]) == 1 and "safety/model_r2" in layer["refits"][0]  # one refit at step 600
     assert (out / expected[0] / "safety_model.pt").is_file() and not (out / expected[1] / "safety_model.pt").exists()
@@ -68,13 +70,13 @@ def test_velocity_with_the_layer_as_the_actors_last_layer(tmp_path):
     assert "layer_last" in (out / "summary.md").read_text()
 
 
-def test_velocity_on_a_ray_cluster_with_the_refit_trigger_and_the_near_margin(tmp_path):
+def test_velocity_on_a_ray_cluster_with_the_period_alone_and_the_near_margin(tmp_path):
     pytest.importorskip("ray", reason="needs the ray extra")
     out = tmp_path / "velocity"
-    extra = ["--algos", "sac", "--methods", "layer", "--refit-trigger", "1e-4", "--margin-near", "0.5"]
+    extra = ["--algos", "sac", "--methods", "layer", "--refit-trigger", "none", "--margin-near", "0.5"]
     assert main([*ARGS, *extra, "--ray-address", "local", "--out", str(out)]) == 0
     result = json.loads((out / "SB3SafeHopperVelocity-v0" / "sac_layer" / "seed_0" / "result.json").read_text())
-    assert result["refit_trigger"] == 1e-4 and result["margin_near"] == 0.5
-    (refit,) = result["refits"]  # the period's, at step 600 (the trigger needs min_refit_gap = 2000 steps)
+    assert result["refit_trigger"] is None and result["margin_near"] == 0.5
+    (refit,) = result["refits"]  # the period's, at step 600
     assert refit["safety/refit_triggered"] == 0.0 and refit["safety/refit_seconds"] > 0
     assert "SB3SafeHopperVelocity-v0 | SAC | layer" in (out / "summary.md").read_text()
