@@ -98,6 +98,10 @@ class PaperDDPGPolicy(TD3Policy):
     :param net_arch: defaults to the paper's ``dict(pi=[100, 100], qf=[500, 500])``
     :param actor_lr_scale: actor learning rate over critic learning rate
     :param critic_weight_decay: L2 weight decay of the critic's optimizer (the actor has none)
+    :param decoupled_weight_decay: decay the critic's weights apart from Adam's step (``torch.optim.AdamW``: each step
+        shrinks them by ``lr * critic_weight_decay``) instead of adding the L2 term to the gradient. Coupled, Adam
+        divides the sum by its running scale, so where the TD errors are small the decay term sets the step and the
+        weights shrink by up to ``lr`` a step whatever the coefficient (Ball-3D's critic decayed to a constant)
     :param n_critics: number of critics (DDPG: 1)
     :param flush_denormal: call ``torch.set_flush_denormal(True)`` and ``torch.set_num_threads(1)``, process-wide
         settings. Under the critic's weight decay the weights of dead units, Adam's moments and the products of the
@@ -116,6 +120,7 @@ class PaperDDPGPolicy(TD3Policy):
         net_arch: list[int] | dict[str, list[int]] | None = None,
         actor_lr_scale: float = 0.1,
         critic_weight_decay: float = 0.01,
+        decoupled_weight_decay: bool = False,
         n_critics: int = 1,
         flush_denormal: bool = True,
         **kwargs: Any,
@@ -130,6 +135,7 @@ class PaperDDPGPolicy(TD3Policy):
             th.set_num_threads(1)
         self.actor_lr_scale = actor_lr_scale
         self.critic_weight_decay = critic_weight_decay
+        self.decoupled_weight_decay = decoupled_weight_decay
         net_arch = dict(pi=[100, 100], qf=[500, 500]) if net_arch is None else net_arch
         super().__init__(observation_space, action_space, lr_schedule, net_arch=net_arch, n_critics=n_critics, **kwargs)
 
@@ -137,7 +143,8 @@ class PaperDDPGPolicy(TD3Policy):
         super()._build(lr_schedule)
         kwargs = {key: value for key, value in self.optimizer_kwargs.items() if key != "weight_decay"}
         self.actor.optimizer = ScaledLrAdam(self.actor.parameters(), lr_scale=self.actor_lr_scale, lr=lr_schedule(1), **kwargs)
-        self.critic.optimizer = th.optim.Adam(
+        critic_optimizer = th.optim.AdamW if self.decoupled_weight_decay else th.optim.Adam
+        self.critic.optimizer = critic_optimizer(
             self.critic.parameters(), lr=lr_schedule(1), weight_decay=self.critic_weight_decay, **kwargs
         )
 
@@ -146,6 +153,7 @@ class PaperDDPGPolicy(TD3Policy):
         data.update(
             actor_lr_scale=self.actor_lr_scale,
             critic_weight_decay=self.critic_weight_decay,
+            decoupled_weight_decay=self.decoupled_weight_decay,
             flush_denormal=self.flush_denormal,
         )
         return data

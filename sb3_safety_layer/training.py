@@ -115,6 +115,7 @@ def algo_kwargs(
     actor_penalty: float = 0.0,
     actor_penalty_scale: str | None = None,
     critic_weight_decay: float | None = None,
+    decoupled_weight_decay: bool = False,
 ) -> dict[str, Any]:
     """
     :param algo: ``ddpg``, ``td3`` or ``sac``
@@ -125,6 +126,7 @@ def algo_kwargs(
     :param actor_penalty_scale: how κ is scaled (:data:`~sb3_safety_layer.last_layer.PENALTY_SCALES`); None: the
         policy's default
     :param critic_weight_decay: DDPG and TD3: the L2 weight decay of the critic's Adam; None: the paper's (0.01)
+    :param decoupled_weight_decay: DDPG and TD3: decay the critic's weights apart from Adam's step (AdamW)
     :return: the keyword arguments of the algorithm: the paper's for DDPG (and TD3, with two critics), SB3's for SAC;
         with ``last_layer`` or the penalty, a policy of :mod:`sb3_safety_layer.policies` that
         :class:`~sb3_safety_layer.last_layer.LastLayerCallback` binds to the env's layer
@@ -143,10 +145,13 @@ def algo_kwargs(
         )
         if actor_penalty_scale is not None:
             kwargs["policy_kwargs"]["actor_penalty_scale"] = actor_penalty_scale
+    decay: dict[str, Any] = {"decoupled_weight_decay": True} if decoupled_weight_decay else {}
     if critic_weight_decay is not None:
+        decay["critic_weight_decay"] = critic_weight_decay
+    if decay:
         if algo == "sac":
-            raise ValueError(f"critic_weight_decay is a setting of the paper's DDPG and TD3, not SAC's: {critic_weight_decay}")
-        kwargs["policy_kwargs"] = dict(kwargs.get("policy_kwargs", {}), critic_weight_decay=critic_weight_decay)
+            raise ValueError(f"the critic's weight decay is a setting of the paper's DDPG and TD3, not SAC's: {decay}")
+        kwargs["policy_kwargs"] = dict(kwargs.get("policy_kwargs", {}), **decay)
     return kwargs
 
 
@@ -292,6 +297,7 @@ def train_agent(
     actor_penalty: float | None = None,
     actor_penalty_scale: str | None = None,
     critic_weight_decay: float | None = None,
+    decoupled_weight_decay: bool = False,
     correction_penalty: float = 0.0,
     eval_episodes: bool = False,
     checkpoint_every: int | None = None,
@@ -320,6 +326,7 @@ def train_agent(
     :param actor_penalty_scale: how κ is scaled (:data:`~sb3_safety_layer.last_layer.PENALTY_SCALES`); None: the
         policy's default
     :param critic_weight_decay: DDPG and TD3: the L2 weight decay of the critic's Adam; None: the paper's (0.01)
+    :param decoupled_weight_decay: DDPG and TD3: decay the critic's weights apart from Adam's step (AdamW)
     :param correction_penalty: the weight of a penalty on the layer's corrections
         (:class:`~sb3_safety_layer.shaping.CorrectionPenaltyWrapper`), 0 for none
     :param eval_episodes: after each training episode, one deterministic episode on a second env built like the
@@ -374,7 +381,16 @@ def train_agent(
         agent._last_obs = None  # type: ignore[assignment]  # a new episode starts
     else:
         action_dim = int(np.prod(env.action_space.shape))  # type: ignore[arg-type]
-        kwargs = algo_kwargs(algo, action_dim, noise_dt, learning, actor_penalty, actor_penalty_scale, critic_weight_decay)
+        kwargs = algo_kwargs(
+            algo,
+            action_dim,
+            noise_dt,
+            learning,
+            actor_penalty,
+            actor_penalty_scale,
+            critic_weight_decay,
+            decoupled_weight_decay,
+        )
         agent = ALGOS[algo](env=env, seed=seed, tensorboard_log=str(out / "tb"), verbose=0, **kwargs)
     callback = SafetyMetricsCallback(verbose=verbose)
     callbacks: list[BaseCallback] = [callback]

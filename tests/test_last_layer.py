@@ -265,8 +265,12 @@ def test_learning_ways_are_one_argument_apart():
     assert no_decay["policy_kwargs"]["critic_weight_decay"] == 0.0 and no_decay["policy_kwargs"]["last_layer"]
     critic_optimizer = DDPG(env=gym.make("Ball1D-v0"), **no_decay).critic.optimizer
     assert critic_optimizer.param_groups[0]["weight_decay"] == 0.0
+    adamw = algo_kwargs("td3", 1, decoupled_weight_decay=True)
+    assert isinstance(TD3(env=gym.make("Ball1D-v0"), **adamw).critic.optimizer, th.optim.AdamW)
     with pytest.raises(ValueError, match="not SAC's"):
         algo_kwargs("sac", 1, critic_weight_decay=0.0)
+    with pytest.raises(ValueError, match="not SAC's"):
+        algo_kwargs("sac", 1, decoupled_weight_decay=True)
 
 
 def test_the_last_layer_with_several_envs_and_a_saved_buffer(ball_model: Path, tmp_path: Path):

@@ -38,11 +38,36 @@ def test_policy_flushes_subnormals_on_one_thread():
         th.set_num_threads(1)
 
 
+def _critic_step_without_gradient(**policy_kwargs: bool) -> tuple[np.ndarray, np.ndarray]:
+    """:return: the critic's weights, and how far one step of its optimizer moves each when the TD error is 0"""
+    kwargs = dict(paper_ddpg_kwargs(1), policy_kwargs=policy_kwargs)
+    critic = DDPG(env=gym.make("Ball1D-v0"), seed=0, **kwargs).policy.critic
+    weights = [p for p in critic.parameters() if p.dim() == 2]
+    before = th.cat([w.detach().flatten() for w in weights])
+    for parameter in critic.parameters():
+        parameter.grad = th.zeros_like(parameter)
+    critic.optimizer.step()
+    return before.numpy(), (th.cat([w.detach().flatten() for w in weights]) - before).abs().numpy()
+
+
+def test_coupled_decay_moves_each_weight_by_the_learning_rate_and_decoupled_by_its_share():
+    # Adam divides the decay term by its own scale: with no TD error each weight moves by lr (1e-3) whatever its size,
+    # which is how Ball-3D's critic decayed to a constant; AdamW shrinks each by lr * decay = 1e-5 of its size.
+    weights, coupled = _critic_step_without_gradient()
+    above_eps = np.abs(weights) > 1e-3  # the decay term 1e-2 * |w| well above Adam's eps (1e-8)
+    np.testing.assert_allclose(coupled[above_eps], 1e-3, rtol=1e-3)
+    weights, decoupled = _critic_step_without_gradient(decoupled_weight_decay=True)
+    # float32 rounds w - 1e-5 w to ~1 % of the step
+    np.testing.assert_allclose(decoupled, 1e-5 * np.abs(weights), rtol=0.05, atol=1e-12)
+
+
 def test_saved_model_keeps_policy_settings(tmp_path):
-    model = DDPG(env=gym.make("Ball1D-v0"), seed=0, **paper_ddpg_kwargs(1))
+    kwargs = dict(paper_ddpg_kwargs(1), policy_kwargs={"decoupled_weight_decay": True})
+    model = DDPG(env=gym.make("Ball1D-v0"), seed=0, **kwargs)
     model.save(tmp_path / "ddpg.zip")
     loaded = DDPG.load(tmp_path / "ddpg.zip")
     assert isinstance(loaded.policy.actor.optimizer, ScaledLrAdam) and loaded.policy.actor.optimizer.lr_scale == 0.1
+    assert isinstance(loaded.policy.critic.optimizer, th.optim.AdamW)
     obs = np.zeros((1, 3), dtype=np.float32)
     np.testing.assert_allclose(loaded.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0])
 
