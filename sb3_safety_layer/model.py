@@ -110,7 +110,7 @@ class SafetySignalModel(nn.Module):
         self.register_buffer("delta_scale", th.ones(self.num_outputs))
         self.margin = np.zeros(self.num_outputs)
         self.margin_level: float | None = None
-        self._numpy_params: dict[str, list[np.ndarray]] = {}
+        self._numpy_params: dict[np.dtype, list[np.ndarray]] = {}
         self.reset_parameters()
         self.register_load_state_dict_post_hook(lambda module, _: module.invalidate_cache())
 
@@ -175,7 +175,7 @@ class SafetySignalModel(nn.Module):
         :param obs: a batch of observations (B, obs_dim), float64 (or float32: see :meth:`predict`)
         :return: ``g`` (B, H * K, |A|) and the drift ``h`` (B, H * K), or None without the drift term
         """
-        layers = self._numpy_params.get(obs.dtype.name) or self._numpy_parameters(obs.dtype)
+        layers = self._numpy_params.get(obs.dtype) or self._numpy_parameters(obs.dtype)  # by dtype: its .name costs µs
         size, rows = len(obs), self.num_outputs
         x = obs @ layers[0]  # all first layers at once
         x += layers[1]
@@ -207,7 +207,7 @@ class SafetySignalModel(nn.Module):
             (``W / std``, ``b - (mean / std) W``) and the output scale into the last, the first layer of the H * K
             networks concatenated; cached until the weights change
         """
-        if dtype.name not in self._numpy_params:
+        if dtype not in self._numpy_params:
             with th.no_grad():
                 params = [t.detach().cpu().double() for pair in zip(self.weights, self.biases, strict=True) for t in pair]
                 inv_std = 1.0 / self.obs_std.double()
@@ -218,8 +218,8 @@ class SafetySignalModel(nn.Module):
                 # the first layers of all networks side by side: (in, H * K * out) and (H * K * out,)
                 params[0] = params[0].permute(1, 0, 2).reshape(self.obs_dim, -1)
                 params[1] = params[1].reshape(-1)
-                self._numpy_params[dtype.name] = [t.numpy().astype(dtype) for t in params]
-        return self._numpy_params[dtype.name]
+                self._numpy_params[dtype] = [t.numpy().astype(dtype) for t in params]
+        return self._numpy_params[dtype]
 
     def invalidate_cache(self) -> None:
         """Forget the numpy copies of the weights; call it after changing the weights by hand."""
