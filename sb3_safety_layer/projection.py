@@ -20,6 +20,7 @@ batched layer of :mod:`sb3_safety_layer.active_set` calls too) trusts checked fl
 
 import math
 import threading
+from collections.abc import Callable
 from functools import lru_cache
 from operator import le
 from typing import NamedTuple
@@ -32,12 +33,23 @@ __all__ = ["Correction", "dalal_correction", "qp_correction"]
 
 ArrayLike = np.ndarray | th.Tensor
 
+
+def _einsum_dot(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """:return: the dot products of the last axes (numpy 1.x's stand-in for ``np.vecdot``)"""
+    return np.einsum("...i,...i->...", x, y)
+
+
+# Each row's g_iᵀg_i in one call: numpy >= 2's gufunc, einsum before.
+_vecdot: Callable[[np.ndarray, np.ndarray], np.ndarray] = getattr(np, "vecdot", _einsum_dot)
+
 # daqp's exit flags (https://darnstrom.github.io/daqp/parameters): 1 optimal, -1 primal infeasible.
 _OPTIMAL = 1
 # Iteration cap of each daqp call (an active-set iteration adds or drops one row; a few dozen suffice here).
 _ITER_LIMIT = 1000
 # Up to this many values, checks run on Python floats (cheaper than numpy's reductions on tiny arrays).
 _SMALL = 16
+# Up to this many rows, the extremes of one sample's row norms are taken on Python floats.
+_LIST_ROWS = 40
 _FLOAT64 = np.dtype(np.float64)
 #: The defaults of :func:`qp_correction`: the degeneracy threshold on ``g_iᵀg_i`` and the relative feasibility tolerance.
 EPS, TOL = 1e-8, 1e-9
@@ -160,7 +172,7 @@ def _check_bounds(low: np.ndarray | None, high: np.ndarray | None) -> None:
     :param low: the lower bound or None
     :param high: the upper bound or None
     """
-    if _valid_small_box(low, high):
+    if _small_box_lists(low, high) is not None:
         return
     if low is not None and not (low < np.inf).all():
         raise ValueError("low must be finite or -inf, got NaN or +inf values")
@@ -170,15 +182,16 @@ def _check_bounds(low: np.ndarray | None, high: np.ndarray | None) -> None:
         raise ValueError("expected low <= high, got low > high for some entries")
 
 
-def _valid_small_box(low: np.ndarray | None, high: np.ndarray | None) -> bool:
+def _small_box_lists(low: np.ndarray | None, high: np.ndarray | None) -> tuple[list[float], list[float]] | None:
     """
-    :return: True if the bounds are small, of one shape, and valid (checked on Python floats, cheaper than numpy's
-        reductions on tiny arrays); False if they are not, or not checked here
+    :return: the bounds as Python floats if they are small, of one shape, and valid (checked on Python floats, cheaper
+        than numpy's reductions on tiny arrays); None if they are not, or not checked here
     """
     if low is None or high is None or low.shape != high.shape or low.size > _SMALL:
-        return False
+        return None
     lows, highs = low.ravel().tolist(), high.ravel().tolist()
-    return all(map(le, lows, highs)) and max(lows) < math.inf and min(highs) > -math.inf  # NaN fails lo <= hi
+    valid = all(map(le, lows, highs)) and max(lows) < math.inf and min(highs) > -math.inf  # NaN fails lo <= hi
+    return (lows, highs) if valid else None
 
 
 def all_finite(x: np.ndarray) -> bool:
@@ -448,7 +461,7 @@ class _Workspace:
 
     __slots__ = ("d", "lower", "model", "sense", "upper")
 
-    def __init__(self, d: int, k: int) -> None:
+    def __init__(self, k: int, d: int) -> None:
         self.d = d
         self.upper, self.lower = np.full(d + k, np.inf), np.full(d + k, -np.inf)
         self.sense = _inequalities(d + k)
@@ -458,10 +471,10 @@ class _Workspace:
 
 
 class _Workspaces(threading.local):
-    """The daqp workspaces by problem size (d, K), one set per thread."""
+    """The daqp workspaces by problem size (K, d), one set per thread."""
 
     def __init__(self) -> None:
-        self.by_size: dict[tuple[int, int], _Workspace] = {}
+        self.by_size: dict[tuple[int, ...], _Workspace] = {}
 
 
 _WORKSPACES = _Workspaces()
@@ -469,18 +482,17 @@ _WORKSPACES = _Workspaces()
 _MAX_WORKSPACES = 16
 
 
-def _workspace(d: int, k: int) -> _Workspace:
+def _workspace(shape: tuple[int, ...]) -> _Workspace:
     """
-    :param d: the number of variables
-    :param k: the number of linear rows
+    :param shape: the shape of the rows (K, d): K linear rows on d variables
     :return: this thread's daqp workspace for QPs of this size
     """
     by_size = _WORKSPACES.by_size
-    workspace = by_size.get((d, k))
+    workspace = by_size.get(shape)
     if workspace is None:
         if len(by_size) >= _MAX_WORKSPACES:
             del by_size[next(iter(by_size))]
-        workspace = by_size[d, k] = _Workspace(d, k)
+        workspace = by_size[shape] = _Workspace(*shape)
     return workspace
 
 
@@ -512,7 +524,7 @@ def _nearest(
     :return: the minimiser and the duals of the rows (K,), or None when daqp reports no optimum (infeasible,
         or its iteration cap)
     """
-    workspace = _workspace(*g.shape[::-1])
+    workspace = _workspace(g.shape)
     d, model, upper, lower = workspace.d, workspace.model, workspace.upper, workspace.lower
     model.settings = {"primal_tol": tol}
     if not g.flags.writeable:  # daqp takes writable buffers only (it does not write to them)
@@ -649,6 +661,27 @@ def _relaxed_point(rows: _Rows, soft_weight: float | None) -> tuple[np.ndarray, 
     return relaxed[0], relaxed[1], t_star > rows.tol
 
 
+def _row_extremes(c: np.ndarray, g: np.ndarray) -> tuple[float, float, float]:
+    """
+    :param c: one sample's constraint values (K,), finite
+    :param g: its gradients (K, d)
+    :return: the least and the largest ``g_iᵀg_i``, and ``max_i |c_i|`` (on Python floats up to ``_LIST_ROWS`` rows,
+        cheaper than numpy's reductions there)
+    """
+    sq_norm = _vecdot(g, g)
+    if len(c) <= _LIST_ROWS:
+        sq_norms, cs = sq_norm.tolist(), c.tolist()
+        return min(sq_norms), max(sq_norms), max(max(cs), -min(cs))
+    return float(sq_norm.min()), float(sq_norm.max()), float(np.abs(c).max())
+
+
+def _nonnegative(duals: np.ndarray) -> np.ndarray:
+    """:return: the duals, the negative ones (rounding) set to 0, in place (tested on Python floats when few)"""
+    if len(duals) > _SMALL or min(duals.tolist(), default=0.0) < 0.0:
+        np.maximum(duals, 0.0, out=duals)
+    return duals
+
+
 def _correct_sample(
     mu: np.ndarray,
     c: np.ndarray,
@@ -676,18 +709,14 @@ def _correct_sample(
     :param soft_weight: the weight of the L1 penalty of the infeasible case, or None
     :return: the action (d,), the multipliers (K,), whether the problem is infeasible
     """
-    if len(c) <= _SMALL:  # on Python floats, cheaper than numpy's reductions on tiny arrays
-        sq_norms = (g * g).sum(axis=1).tolist()
-        least, most, c_max = min(sq_norms), max(sq_norms), max(map(abs, c.tolist()))
-    else:
-        sq_norm = np.einsum("ij,ij->i", g, g)
-        least, most, c_max = float(sq_norm.min()), float(sq_norm.max()), float(np.abs(c).max())
+    least, most, c_max = _row_extremes(c, g)
     if least > eps:
         # tol · s with a lower bound of s (see qp_correction): max_i |c_i| / ‖g_i‖ >= ‖c‖_∞ / max_i ‖g_i‖
-        scale = 1.0 + max(max(map(abs, mu.tolist())), c_max / math.sqrt(most))
+        mus = mu.tolist()
+        scale = 1.0 + max(max(mus), -min(mus), c_max / math.sqrt(most))
         solved = _nearest(mu, g, -c, low, high, tol * scale)
         if solved is not None:
-            return solved[0], np.maximum(solved[1], 0.0), False
+            return solved[0], _nonnegative(solved[1]), False
         rows = _unit_rows(mu, c, g, values, low, high, eps, tol)
         x, duals, infeasible = _relaxed_point(rows, soft_weight)
     else:
@@ -748,7 +777,7 @@ def _qp_single(
     :func:`qp_correction` of one sample checked by :func:`_is_single`: the same steps, without the batch, the tests of
     the values and the box on Python floats (cheaper than numpy's reductions on tiny arrays).
     """
-    values = g @ mu
+    values = np.dot(g, mu)
     values += c
     vs = values.tolist()
     finite = math.isfinite(sum(vs))
@@ -811,8 +840,10 @@ def _bound_lists(low: np.ndarray | None, high: np.ndarray | None, d: int) -> tup
     """
     :return: the checked bounds of one sample as Python floats, -inf / +inf where None (see :func:`_check_bounds`)
     """
-    if not _valid_small_box(low, high):
-        _check_bounds(low, high)
+    lists = _small_box_lists(low, high)
+    if lists is not None:
+        return lists
+    _check_bounds(low, high)
     return ([-math.inf] * d if low is None else low.tolist()), ([math.inf] * d if high is None else high.tolist())
 
 
