@@ -177,7 +177,7 @@ class SafetySignalModel(nn.Module):
         """
         layers = self._numpy_params.get(obs.dtype) or self._numpy_parameters(obs.dtype)  # by dtype: its .name costs µs
         size, rows = len(obs), self.num_outputs
-        x = obs @ layers[0]  # all first layers at once
+        x = np.dot(obs, layers[0])  # all first layers at once (np.dot: less dispatch than @ on a 2d product)
         x += layers[1]
         # (H * K, B, hidden): one product per network (for one sample a reshape, no transpose)
         x = x.reshape(rows, 1, -1) if size == 1 else x.reshape(size, rows, -1).transpose(1, 0, 2)
@@ -215,9 +215,10 @@ class SafetySignalModel(nn.Module):
                 params[0] = params[0] * inv_std[None, :, None]
                 scale = self.delta_scale.double()[:, None, None]
                 params[-2], params[-1] = params[-2] * scale, params[-1] * scale
-                # the first layers of all networks side by side: (in, H * K * out) and (H * K * out,)
+                # the first layers of all networks side by side: (in, H * K * out) and (1, H * K * out) (a bias of
+                # the product's shape adds in half the time of a broadcast one on a batch of one)
                 params[0] = params[0].permute(1, 0, 2).reshape(self.obs_dim, -1)
-                params[1] = params[1].reshape(-1)
+                params[1] = params[1].reshape(1, -1)
                 self._numpy_params[dtype] = [t.numpy().astype(dtype) for t in params]
         return self._numpy_params[dtype]
 
