@@ -201,31 +201,51 @@ def one_row_sample(
     :return: the action, its active row and the rows' values ``offset + g a`` there, or None where the closed form does
         not settle the sample (a bound reached, another row crossed, a crossed row that cannot act): a solver's case
     """
-    best, lam, inv_norms, scale = -1, 0.0, [], 0.0
-    for i, (row, value, o) in enumerate(zip(g, values, offset, strict=True)):
-        sq_norm = sum(map(mul, row, row))
-        if sq_norm <= _EPS:
-            if value > 0.0:
+    best, lam = -1, 0.0
+    for i, value in enumerate(values):
+        if value > 0.0:  # a crossed row: its λ (the others' norms matter only to the tolerance, below)
+            sq_norm = sum(map(mul, g[i], g[i]))
+            if sq_norm <= _EPS:
                 return None
-            inv_norms.append(0.0)
-            continue
-        inv_norm = 1.0 / math.sqrt(sq_norm)
-        inv_norms.append(inv_norm)
-        scale = max(scale, abs(o * inv_norm))
-        if value > 0.0 and value / sq_norm > lam:
-            best, lam = i, value / sq_norm
+            if value / sq_norm > lam:
+                best, lam = i, value / sq_norm
     if best < 0:
         return None
     action = [m - lam * x for m, x in zip(mu, g[best], strict=True)]
     if not (all(map(le, low, action)) and all(map(le, action, high))):
         return None
-    tol, after = _KKT_TOL * (1.0 + max(map(abs, mu)) + scale), []
-    for o, row, inv_norm in zip(offset, g, inv_norms, strict=True):
-        value = o + sum(map(mul, row, action))
-        if value * inv_norm > tol:
-            return None
-        after.append(value)
+    after = [o + sum(map(mul, row, action)) for o, row in zip(offset, g, strict=True)]
+    if max(after) > 0.0 and not _meets_kkt(mu, offset, g, after):  # at or below 0 everywhere: met at any tolerance
+        return None
     return action, best, after
+
+
+def _meets_kkt(mu: list[float], offset: list[float], g: list[list[float]], after: list[float]) -> bool:
+    """
+    :func:`one_row_sample`'s test of the rows at its point, on Python floats: every ``(offset_i + g_iᵀa) / ‖g_i‖`` within
+    :func:`one_row`'s tolerance ``_KKT_TOL · (1 + ‖mu‖_∞ + max_i |offset_i| / ‖g_i‖)`` (rows that cannot act: 0). Its
+    lower bound without the offsets comes first: it settles the usual case, the active row's rounding, from the norms
+    of the rows above 0 alone.
+
+    :param mu: the proposed action (d,)
+    :param offset: the rows' offsets (R,)
+    :param g: their gradients (R, d)
+    :param after: their values at the point (R,)
+    :return: whether the point meets the rows to the tolerance
+    """
+    size = max(max(mu), -min(mu))
+    least = _KKT_TOL * (1.0 + size)
+    if all(value * _inv_norm(row) <= least for value, row in zip(after, g, strict=True) if value > 0.0):
+        return True
+    inv_norms = [_inv_norm(row) for row in g]
+    tol = _KKT_TOL * (1.0 + size + max(abs(o) * inv_norm for o, inv_norm in zip(offset, inv_norms, strict=True)))
+    return all(value * inv_norm <= tol for value, inv_norm in zip(after, inv_norms, strict=True))
+
+
+def _inv_norm(row: list[float]) -> float:
+    """:return: ``1 / ‖g_i‖``, 0 for a row that cannot act (``g_iᵀg_i <= eps``)"""
+    sq_norm = sum(map(mul, row, row))
+    return 0.0 if sq_norm <= _EPS else 1.0 / math.sqrt(sq_norm)
 
 
 def _held_at_bounds(
