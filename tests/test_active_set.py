@@ -147,7 +147,7 @@ def test_non_finite_rows_raise_where_a_correction_needs_them(mode: str):
 @given(batches())
 def test_the_closed_form_of_one_sample_is_exact(batch: dict[str, np.ndarray]):
     """one_row_sample (Python floats): where it settles a sample, daqp's point, inside the box, the values at it; where
-    one_row settles it too, the same point and row."""
+    one_row settles it too, the same point, and the same row unless the box alone settles it there."""
     mu, offset, g, low, high = batch["mu"], batch["offset"], batch["g"], batch["low"], batch["high"]
     values = offset + (g @ mu[:, :, None])[:, :, 0]
     action, rows, _, settled = one_row(mu, offset, g, values, low, high)
@@ -164,7 +164,8 @@ def test_the_closed_form_of_one_sample_is_exact(batch: dict[str, np.ndarray]):
         np.testing.assert_allclose(found[2], offset[i] + g[i] @ point, atol=1e-12)
         if settled[i]:
             np.testing.assert_allclose(point, action[i], atol=1e-12)
-            assert rows[i, found[1]]
+            # the same row, unless one_row settled it by the box alone (a tie: the row reaches 0 at the bound)
+            assert rows[i, found[1]] or not rows[i].any()
 
 
 @PROPERTY
