@@ -85,6 +85,13 @@ METHODS: dict[str, Method] = {
         actor_penalty_scale="constant",
         decoupled_weight_decay=True,
     ),
+    "safety_layer_last_penalty10_decay1e-3": Method(
+        "qp",
+        learning="last_layer",
+        actor_penalty=DEFAULT_ACTOR_PENALTY,
+        actor_penalty_scale="constant",
+        critic_weight_decay=1e-3,
+    ),
     "safety_layer_executed_penalty": Method("qp", learning="executed", actor_penalty=1.0, actor_penalty_scale="constant"),
     "safety_layer_penalty": Method("qp", correction_penalty=0.1),
 }
