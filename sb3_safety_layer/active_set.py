@@ -31,11 +31,11 @@ _EPS = EPS
 # many of those it leaves (below, their numpy calls cost more than daqp's solves: docs/safety_layer.md, "The runtime
 # layer").
 _CLOSED_MIN, _SEARCH_MIN = 3, 8
-# The layer's own steps (solve_one, solve_samples below _CLOSED_MIN): a sample with at most this many entries in g
+# The layer's own steps (solve_one, solve_samples below _ONE_BY_ONE): a sample with at most this many entries in g
 # takes the closed form on Python floats first (:func:`one_row_sample`, cheaper than daqp's call there).
 _SMALL_ROWS = 48
-# From _CLOSED_MIN to below this many samples, the layer's VecEnv step takes that closed form one sample at a time
-# (fewer numpy calls than one_row's for the batch), daqp for the samples it leaves (the search needs _SEARCH_MIN).
+# Below this many samples, the layer's VecEnv step takes that closed form one sample at a time (fewer numpy calls than
+# one_row's for the batch), daqp for the samples it leaves (the search needs _SEARCH_MIN).
 _ONE_BY_ONE = 6
 _NOT_FINITE = (
     "the linearised constraints are not finite (NaN or inf in the offsets or gradients: check the observations, "
@@ -468,8 +468,8 @@ def solve_samples(
 ) -> tuple[np.ndarray, np.ndarray, list[int], list[bool]]:
     """
     The correction of the samples ``todo`` of a batch, those that need one (the layer's VecEnv step, which has found
-    them): :func:`solve_needed` on them, a handful straight to daqp. The points are those of :func:`solve_batch` with
-    ``few_to_daqp=True``.
+    them): fewer than ``_ONE_BY_ONE`` one by one as :func:`solve_one` (the closed form of one active row, daqp for what
+    it leaves), more by :func:`solve_needed`. The points are those of :func:`solve_batch`.
 
     :param mu: the proposed actions (B, d), finite, float64
     :param offset: ``c + h + margin`` of every row (B, R)
@@ -484,17 +484,15 @@ def solve_samples(
         rows and their infeasibility flags
     :raises ValueError: the rows of a sample are not finite
     """
-    if mode == "qp" and len(todo) < _CLOSED_MIN:  # a handful: daqp, one by one
-        solved = [_by_daqp_one(mu[i], offset[i], g[i], values[i], low, high, soft_weight) for i in todo]
-    elif mode == "qp" and len(todo) < _ONE_BY_ONE and g[0].size <= _SMALL_ROWS:  # the closed form, one by one
-        if not all_finite(values[todo]):
-            raise ValueError(_NOT_FINITE)
+    if mode == "qp" and len(todo) < _ONE_BY_ONE and g[0].size <= _SMALL_ROWS:  # one by one, as solve_one
         lows, highs = low.tolist(), high.tolist()
         solved = [
             _closed_form_one(mu[i], offset[i], g[i], values[i], lows, highs)
             or _by_daqp_one(mu[i], offset[i], g[i], values[i], low, high, soft_weight)
             for i in todo
         ]
+    elif mode == "qp" and len(todo) < _CLOSED_MIN:  # a handful of large samples: daqp, one by one
+        solved = [_by_daqp_one(mu[i], offset[i], g[i], values[i], low, high, soft_weight) for i in todo]
     else:
         solved = []
     if solved:

@@ -222,8 +222,8 @@ def test_training_runs_with_every_algorithm(algo, ball_model):
 
 def test_vec_env_wrapper_solves_only_for_the_envs_that_need_it(monkeypatch: pytest.MonkeyPatch) -> None:
     calls = []
-    solve = projection._correct_sample  # daqp's solve of one sample
-    monkeypatch.setattr(projection, "_correct_sample", lambda mu, *args: calls.append(mu) or solve(mu, *args))
+    solve = active_set._closed_form_one  # a few samples' solve, one by one (daqp for what it leaves)
+    monkeypatch.setattr(active_set, "_closed_form_one", lambda mu, *args: calls.append(mu) or solve(mu, *args))
     venv = DummyVecEnv([EchoEnv] * 4)
     model = constant_model(venv.observation_space, venv.action_space, np.array([[1.0, 0.0]]))
     layered = SafetyLayerVecEnvWrapper(venv, model)
@@ -283,8 +283,8 @@ def test_horizon_layer_stops_the_ship_where_one_step_cannot():
 
 
 def test_vec_env_batch_takes_the_closed_form_and_equals_daqp(monkeypatch: pytest.MonkeyPatch) -> None:
-    """16 envs, random actions: every correction crosses the one row (a_0 <= 1); a step with a few of them goes to daqp,
-    one with more to the closed form, without a daqp call."""
+    """16 envs, random actions: every correction crosses the one row (a_0 <= 1); the closed form settles each, one by
+    one for a few, for the batch for more, without a daqp call."""
     calls = []
     solve = projection._correct_sample
     monkeypatch.setattr(projection, "_correct_sample", lambda *args: calls.append(args) or solve(*args))
@@ -292,18 +292,17 @@ def test_vec_env_batch_takes_the_closed_form_and_equals_daqp(monkeypatch: pytest
     model = constant_model(venv.observation_space, venv.action_space, np.array([[1.0, 0.0]]))
     layered = SafetyLayerVecEnvWrapper(venv, model)
     layered.reset()
-    closed_form_steps = 0
+    corrected = []
     for actions in np.random.default_rng(0).uniform(-2, 2, (20, 16, 2)).astype(np.float32):
         before = len(calls)
         _, _, _, infos = layered.step(actions)
-        corrected = int((actions[:, 0] > 1.0).sum())
-        assert len(calls) - before == (corrected if corrected < active_set._CLOSED_MIN else 0)
-        closed_form_steps += corrected >= active_set._CLOSED_MIN
+        assert len(calls) == before  # no daqp call (the reference below makes some)
+        corrected.append(int((actions[:, 0] > 1.0).sum()))
         for action, info in zip(actions, infos, strict=True):
             reference = qp_correction(action.astype(np.float64), np.array([-1.0]), np.array([[1.0, 0.0]]), -2.0, 2.0)
             np.testing.assert_allclose(info["action_executed"], reference.action, atol=1e-9)
             assert info["safety_intervened"] == (action[0] > 1.0) and info["safety_active_constraints"] == (action[0] > 1.0)
-    assert closed_form_steps > 10
+    assert min(corrected) < active_set._ONE_BY_ONE <= max(corrected)  # steps of both ways were taken
 
 
 @pytest.mark.parametrize("mode, soft_weight", [("qp", None), ("qp", 1.0), ("dalal", None)])
