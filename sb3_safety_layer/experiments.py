@@ -51,8 +51,7 @@ class Method(NamedTuple):
     learning: str = "proposed"  # how the agent learns under the layer (training.LEARNING)
     actor_penalty: float = 0.0  # κ of the actor's penalty on proposals beyond the linearised constraints
     actor_penalty_scale: str | None = None  # how κ is scaled (last_layer.PENALTY_SCALES); None: the policy's default
-    critic_weight_decay: float | None = None  # the L2 weight decay of DDPG's critic; None: the paper's (0.01)
-    decoupled_weight_decay: bool = False  # decay the critic's weights apart from Adam's step (AdamW)
+    critic_kwargs: dict[str, Any] | None = None  # changes to the paper's critic (training.CRITIC_OPTIONS), None: none
     correction_penalty: float = 0.0  # the weight of CorrectionPenaltyWrapper, 0 for none
 
 
@@ -76,21 +75,35 @@ METHODS: dict[str, Method] = {
         learning="last_layer",
         actor_penalty=DEFAULT_ACTOR_PENALTY,
         actor_penalty_scale="constant",
-        critic_weight_decay=0.0,
+        critic_kwargs={"critic_weight_decay": 0.0},
     ),
     "safety_layer_last_penalty10_adamw": Method(
         "qp",
         learning="last_layer",
         actor_penalty=DEFAULT_ACTOR_PENALTY,
         actor_penalty_scale="constant",
-        decoupled_weight_decay=True,
+        critic_kwargs={"decoupled_weight_decay": True},
     ),
     "safety_layer_last_penalty10_decay1e-3": Method(
         "qp",
         learning="last_layer",
         actor_penalty=DEFAULT_ACTOR_PENALTY,
         actor_penalty_scale="constant",
-        critic_weight_decay=1e-3,
+        critic_kwargs={"critic_weight_decay": 1e-3},
+    ),
+    "safety_layer_last_penalty10_decay3e-3": Method(
+        "qp",
+        learning="last_layer",
+        actor_penalty=DEFAULT_ACTOR_PENALTY,
+        actor_penalty_scale="constant",
+        critic_kwargs={"critic_weight_decay": 3e-3},
+    ),
+    "safety_layer_last_penalty10_layernorm": Method(
+        "qp",
+        learning="last_layer",
+        actor_penalty=DEFAULT_ACTOR_PENALTY,
+        actor_penalty_scale="constant",
+        critic_kwargs={"critic_weight_decay": 0.0, "critic_layer_norm": True},
     ),
     "safety_layer_executed_penalty": Method("qp", learning="executed", actor_penalty=1.0, actor_penalty_scale="constant"),
     "safety_layer_penalty": Method("qp", correction_penalty=0.1),
@@ -183,8 +196,7 @@ def run_one(run: Run) -> Path:
         learning=method.learning,
         actor_penalty=method.actor_penalty,
         actor_penalty_scale=method.actor_penalty_scale,
-        critic_weight_decay=method.critic_weight_decay,
-        decoupled_weight_decay=method.decoupled_weight_decay,
+        critic_kwargs=method.critic_kwargs,
         correction_penalty=method.correction_penalty,
         verbose=0,
         max_episodes=run.episodes,

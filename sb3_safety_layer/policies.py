@@ -15,7 +15,7 @@ import numpy as np
 import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.noise import OrnsteinUhlenbeckActionNoise
-from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.policies import BasePolicy, ContinuousCritic
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from stable_baselines3.common.type_aliases import PyTorchObs
 from stable_baselines3.sac.policies import Actor as SACActor
@@ -102,6 +102,9 @@ class PaperDDPGPolicy(TD3Policy):
         shrinks them by ``lr * critic_weight_decay``) instead of adding the L2 term to the gradient. Coupled, Adam
         divides the sum by its running scale, so where the TD errors are small the decay term sets the step and the
         weights shrink by up to ``lr`` a step whatever the coefficient (Ball-3D's critic decayed to a constant)
+    :param critic_layer_norm: a ``LayerNorm`` after each hidden layer of the critic, before its activation (Ba et al.
+        2016; Ball et al. 2023 use it against the critic's extrapolation): the features keep one norm however far an
+        observation lies from the data, so Q cannot grow without bound along an unbounded coordinate (the Corridor's y)
     :param n_critics: number of critics (DDPG: 1)
     :param flush_denormal: call ``torch.set_flush_denormal(True)`` and ``torch.set_num_threads(1)``, process-wide
         settings. Under the critic's weight decay the weights of dead units, Adam's moments and the products of the
@@ -121,6 +124,7 @@ class PaperDDPGPolicy(TD3Policy):
         actor_lr_scale: float = 0.1,
         critic_weight_decay: float = 0.01,
         decoupled_weight_decay: bool = False,
+        critic_layer_norm: bool = False,
         n_critics: int = 1,
         flush_denormal: bool = True,
         **kwargs: Any,
@@ -136,6 +140,7 @@ class PaperDDPGPolicy(TD3Policy):
         self.actor_lr_scale = actor_lr_scale
         self.critic_weight_decay = critic_weight_decay
         self.decoupled_weight_decay = decoupled_weight_decay
+        self.critic_layer_norm = critic_layer_norm
         net_arch = dict(pi=[100, 100], qf=[500, 500]) if net_arch is None else net_arch
         super().__init__(observation_space, action_space, lr_schedule, net_arch=net_arch, n_critics=n_critics, **kwargs)
 
@@ -148,15 +153,35 @@ class PaperDDPGPolicy(TD3Policy):
             self.critic.parameters(), lr=lr_schedule(1), weight_decay=self.critic_weight_decay, **kwargs
         )
 
+    def make_critic(self, features_extractor: BaseFeaturesExtractor | None = None) -> ContinuousCritic:
+        critic = super().make_critic(features_extractor)
+        if self.critic_layer_norm:
+            for i, q_net in enumerate(critic.q_networks):
+                critic.q_networks[i] = _with_layer_norm(q_net)
+                critic.add_module(f"qf{i}", critic.q_networks[i])  # replaces the module of that name
+        return critic
+
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
         data.update(
             actor_lr_scale=self.actor_lr_scale,
             critic_weight_decay=self.critic_weight_decay,
             decoupled_weight_decay=self.decoupled_weight_decay,
+            critic_layer_norm=self.critic_layer_norm,
             flush_denormal=self.flush_denormal,
         )
         return data
+
+
+def _with_layer_norm(q_net: th.nn.Module) -> th.nn.Sequential:
+    """:return: a critic's ``Sequential`` with the same modules and a ``LayerNorm`` after each hidden ``Linear``"""
+    layers: list[th.nn.Module] = []
+    linear = [m for m in q_net.children() if isinstance(m, th.nn.Linear)]
+    for module in q_net.children():
+        layers.append(module)
+        if isinstance(module, th.nn.Linear) and module is not linear[-1]:
+            layers.append(th.nn.LayerNorm(module.out_features))
+    return th.nn.Sequential(*layers)
 
 
 def paper_ddpg_kwargs(action_dim: int, noise_dt: float = PAPER_OU_DT) -> dict[str, Any]:

@@ -42,6 +42,10 @@ DEFAULT_ACTOR_PENALTY = 10.0
 #: How an agent learns under the layer unless told otherwise: through it (with the penalty, DEFAULT_ACTOR_PENALTY);
 #: chosen by measurement, ``docs/RESULTS.md``, "Learning under the layer"
 DEFAULT_LEARNING = "last_layer"
+#: The critic's settings that :func:`algo_kwargs` can change from the paper's DDPG (and TD3):
+#: :class:`~sb3_safety_layer.policies.PaperDDPGPolicy`'s ``critic_weight_decay`` (paper: 0.01), ``decoupled_weight_decay``
+#: (AdamW) and ``critic_layer_norm``
+CRITIC_OPTIONS = ("critic_weight_decay", "decoupled_weight_decay", "critic_layer_norm")
 
 
 def make_env(
@@ -114,8 +118,7 @@ def algo_kwargs(
     learning: str = "proposed",
     actor_penalty: float = 0.0,
     actor_penalty_scale: str | None = None,
-    critic_weight_decay: float | None = None,
-    decoupled_weight_decay: bool = False,
+    critic_kwargs: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """
     :param algo: ``ddpg``, ``td3`` or ``sac``
@@ -125,8 +128,8 @@ def algo_kwargs(
     :param actor_penalty: κ, the weight of the actor's penalty on proposals beyond the linearised constraints
     :param actor_penalty_scale: how κ is scaled (:data:`~sb3_safety_layer.last_layer.PENALTY_SCALES`); None: the
         policy's default
-    :param critic_weight_decay: DDPG and TD3: the L2 weight decay of the critic's Adam; None: the paper's (0.01)
-    :param decoupled_weight_decay: DDPG and TD3: decay the critic's weights apart from Adam's step (AdamW)
+    :param critic_kwargs: DDPG and TD3: changes to the paper's critic, some of :data:`CRITIC_OPTIONS`
+        (:class:`~sb3_safety_layer.policies.PaperDDPGPolicy`'s arguments), or None for the paper's
     :return: the keyword arguments of the algorithm: the paper's for DDPG (and TD3, with two critics), SB3's for SAC;
         with ``last_layer`` or the penalty, a policy of :mod:`sb3_safety_layer.policies` that
         :class:`~sb3_safety_layer.last_layer.LastLayerCallback` binds to the env's layer
@@ -145,13 +148,13 @@ def algo_kwargs(
         )
         if actor_penalty_scale is not None:
             kwargs["policy_kwargs"]["actor_penalty_scale"] = actor_penalty_scale
-    decay: dict[str, Any] = {"decoupled_weight_decay": True} if decoupled_weight_decay else {}
-    if critic_weight_decay is not None:
-        decay["critic_weight_decay"] = critic_weight_decay
-    if decay:
+    if critic_kwargs:
+        unknown = sorted(set(critic_kwargs) - set(CRITIC_OPTIONS))
+        if unknown:
+            raise ValueError(f"unknown critic options {unknown}, expected some of {list(CRITIC_OPTIONS)}")
         if algo == "sac":
-            raise ValueError(f"the critic's weight decay is a setting of the paper's DDPG and TD3, not SAC's: {decay}")
-        kwargs["policy_kwargs"] = dict(kwargs.get("policy_kwargs", {}), **decay)
+            raise ValueError(f"the critic options are settings of the paper's DDPG and TD3, not SAC's: {critic_kwargs}")
+        kwargs["policy_kwargs"] = dict(kwargs.get("policy_kwargs", {}), **critic_kwargs)
     return kwargs
 
 
@@ -296,8 +299,7 @@ def train_agent(
     learning: str | None = None,
     actor_penalty: float | None = None,
     actor_penalty_scale: str | None = None,
-    critic_weight_decay: float | None = None,
-    decoupled_weight_decay: bool = False,
+    critic_kwargs: dict[str, Any] | None = None,
     correction_penalty: float = 0.0,
     eval_episodes: bool = False,
     checkpoint_every: int | None = None,
@@ -325,8 +327,7 @@ def train_agent(
         (needs the layer); None: :data:`DEFAULT_ACTOR_PENALTY` with a layer, 0 without
     :param actor_penalty_scale: how κ is scaled (:data:`~sb3_safety_layer.last_layer.PENALTY_SCALES`); None: the
         policy's default
-    :param critic_weight_decay: DDPG and TD3: the L2 weight decay of the critic's Adam; None: the paper's (0.01)
-    :param decoupled_weight_decay: DDPG and TD3: decay the critic's weights apart from Adam's step (AdamW)
+    :param critic_kwargs: DDPG and TD3: changes to the paper's critic (see :func:`algo_kwargs`), or None
     :param correction_penalty: the weight of a penalty on the layer's corrections
         (:class:`~sb3_safety_layer.shaping.CorrectionPenaltyWrapper`), 0 for none
     :param eval_episodes: after each training episode, one deterministic episode on a second env built like the
@@ -388,8 +389,7 @@ def train_agent(
             learning,
             actor_penalty,
             actor_penalty_scale,
-            critic_weight_decay,
-            decoupled_weight_decay,
+            critic_kwargs,
         )
         agent = ALGOS[algo](env=env, seed=seed, tensorboard_log=str(out / "tb"), verbose=0, **kwargs)
     callback = SafetyMetricsCallback(verbose=verbose)

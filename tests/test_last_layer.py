@@ -261,16 +261,18 @@ def test_learning_ways_are_one_argument_apart():
     assert penalty["policy"] is SafeSACPolicy and not penalty["policy_kwargs"]["last_layer"]
     with pytest.raises(ValueError, match="learning must be one of"):
         algo_kwargs("ddpg", 1, learning="projected")
-    no_decay = algo_kwargs("ddpg", 1, learning="last_layer", critic_weight_decay=0.0)
+    no_decay = algo_kwargs("ddpg", 1, learning="last_layer", critic_kwargs={"critic_weight_decay": 0.0})
     assert no_decay["policy_kwargs"]["critic_weight_decay"] == 0.0 and no_decay["policy_kwargs"]["last_layer"]
     critic_optimizer = DDPG(env=gym.make("Ball1D-v0"), **no_decay).critic.optimizer
     assert critic_optimizer.param_groups[0]["weight_decay"] == 0.0
-    adamw = algo_kwargs("td3", 1, decoupled_weight_decay=True)
-    assert isinstance(TD3(env=gym.make("Ball1D-v0"), **adamw).critic.optimizer, th.optim.AdamW)
+    adamw = algo_kwargs("td3", 1, critic_kwargs={"decoupled_weight_decay": True, "critic_layer_norm": True})
+    critic = TD3(env=gym.make("Ball1D-v0"), **adamw).critic
+    assert isinstance(critic.optimizer, th.optim.AdamW)
+    assert [sum(isinstance(m, th.nn.LayerNorm) for m in q) for q in critic.q_networks] == [2, 2]  # both critics
     with pytest.raises(ValueError, match="not SAC's"):
-        algo_kwargs("sac", 1, critic_weight_decay=0.0)
-    with pytest.raises(ValueError, match="not SAC's"):
-        algo_kwargs("sac", 1, decoupled_weight_decay=True)
+        algo_kwargs("sac", 1, critic_kwargs={"critic_weight_decay": 0.0})
+    with pytest.raises(ValueError, match=r"unknown critic options \['weight_decay'\]"):
+        algo_kwargs("ddpg", 1, critic_kwargs={"weight_decay": 0.0})
 
 
 def test_the_last_layer_with_several_envs_and_a_saved_buffer(ball_model: Path, tmp_path: Path):
