@@ -11,6 +11,7 @@ Each run folder holds ``run.json`` (its settings), ``monitor.csv`` (one row per 
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -251,6 +252,39 @@ def plot_positions(runs: list[RunRecord], env_id: str, early: int = 10, late: in
     return figure
 
 
+def plot_heights(runs: list[RunRecord], env_id: str) -> Figure:
+    """
+    Where each training episode ended in ``y`` (the Corridor is unbounded in ``y``: an agent that flies away from the
+    target ends far above or below it), one panel per method, one line per seed, the target's ``y`` dashed.
+
+    :param runs: the runs
+    :param env_id: their env (a Spaceship env)
+    :return: the figure (drawn without pyplot: save it with ``figure.savefig``)
+    """
+    from matplotlib.figure import Figure
+
+    env: Any = gym.make(env_id).unwrapped
+    target_y = float(env.target[1])
+    methods = sorted({run.method for run in runs})
+    columns = min(3, len(methods))
+    rows = -(-len(methods) // columns)
+    figure = Figure(figsize=(4.5 * columns, 3.0 * rows))
+    axes = figure.subplots(rows, columns, squeeze=False, sharey=True).ravel()
+    for axis in axes[len(methods) :]:
+        axis.set_visible(False)
+    for axis, method in zip(axes, methods, strict=False):
+        for run in runs:
+            if run.method == method:
+                axis.plot([positions[-1, 1] for positions in run.episodes], lw=0.8, label=f"seed {run.seed}")
+        axis.axhline(target_y, color="r", ls="--", lw=0.8)
+        axis.set(title=method, xlabel="training episode", ylabel="y at the episode's end")
+        axis.title.set_fontsize(8)
+        axis.legend(fontsize=7)
+    figure.suptitle(f"{env_id}: where the training episodes ended (target dashed)")
+    figure.tight_layout(rect=(0.0, 0.0, 1.0, 0.96))
+    return figure
+
+
 def _draw_region(axis: Any, env: Any, low: np.ndarray, high: np.ndarray) -> None:
     """Draw the feasible region's edges (solid), the safety margin (dashed) and the target (red disc)."""
     import matplotlib.patches as patches
@@ -386,20 +420,29 @@ def plot_ball(runs: list[RunRecord], env_id: str) -> Figure:
 
 
 def analyze(
-    out: str | Path, early: int = 10, late: int = 10, other_targets: dict[str, tuple[float, float]] | None = None
+    out: str | Path,
+    early: int = 10,
+    late: int = 10,
+    other_targets: dict[str, tuple[float, float]] | None = None,
+    also: Sequence[str | Path] = (),
+    methods: Sequence[str] | None = None,
 ) -> str:
     """
-    Write ``analysis.md`` and a figure into ``out``: for a Spaceship env :func:`spaceship_report`,
-    :func:`counterfactual_report` and ``positions.png`` (:func:`plot_positions`); for a Ball env
-    :func:`ball_report` and ``ball.png`` (:func:`plot_ball`).
+    Write ``analysis.md`` and figures into ``out``: for a Spaceship env :func:`spaceship_report`,
+    :func:`counterfactual_report`, ``positions.png`` (:func:`plot_positions`) and ``heights.png``
+    (:func:`plot_heights`); for a Ball env :func:`ball_report` and ``ball.png`` (:func:`plot_ball`).
 
     :param out: the output folder of ``reproduce`` on a Spaceship or Ball env
     :param early: number of first episodes shown and counted apart
     :param late: number of last episodes shown and summarised
     :param other_targets: name -> another target position, to count the paths that would have reached it (Spaceship)
+    :param also: more output folders of ``reproduce`` whose runs join those of ``out`` (the same env)
+    :param methods: only the runs of these methods, or None for all
     :return: the report
     """
-    runs = read_runs(out)
+    runs = [run for folder in (out, *also) for run in read_runs(folder) if methods is None or run.method in methods]
+    if not runs:
+        raise ValueError(f"no finished run of the methods {list(methods or [])} in {[str(out), *map(str, also)]}")
     env_ids = {run.settings["env_id"] for run in runs}
     if len(env_ids) != 1:
         raise ValueError(f"expected the runs of one env in {out}, got {sorted(env_ids)}")
@@ -411,6 +454,7 @@ def analyze(
     elif hasattr(env, "target_reward"):
         report = spaceship_report(runs, env_id, late) + "\n\n" + counterfactual_report(runs, env_id, early, other_targets)
         save_figure(lambda: plot_positions(runs, env_id, early, late), Path(out) / "positions.png", dpi=90)
+        save_figure(lambda: plot_heights(runs, env_id), Path(out) / "heights.png", dpi=90)
     else:
         raise ValueError(f"the analysis is for the Spaceship and Ball envs, got {env_id}")
     (Path(out) / "analysis.md").write_text(report + "\n")

@@ -330,8 +330,9 @@ def analyze(args: argparse.Namespace) -> int:
     from sb3_safety_layer.analysis import analyze as analyze_runs
 
     targets = {f"other target {i + 1}": _point(text) for i, text in enumerate(args.other_target or [])}
-    print(analyze_runs(args.out, early=args.early, late=args.late, other_targets=targets))
-    print(f"report: {Path(args.out) / 'analysis.md'}, figure beside it (positions.png: Spaceship, ball.png: Ball)")
+    methods = None if args.methods is None else args.methods.split(",")
+    print(analyze_runs(args.out, args.early, args.late, targets, args.also or (), methods))
+    print(f"report: {Path(args.out) / 'analysis.md'}, figures beside it (positions.png and heights.png, or ball.png)")
     return 0
 
 
@@ -389,6 +390,10 @@ def _analyze_flags(sub: argparse.ArgumentParser) -> None:
         metavar="X,Y",
         help="also count the paths that would have reached this target (repeatable), e.g. 0.5,1.0",
     )
+    sub.add_argument(
+        "--also", action="append", metavar="FOLDER", help="another output folder of reproduce whose runs join (repeatable)"
+    )
+    sub.add_argument("--methods", help="comma-separated: only the runs of these methods (default: all)")
     sub.set_defaults(run=analyze)
 
 

@@ -195,6 +195,19 @@ def test_analyze_command(tmp_path: Path, capsys: pytest.CaptureFixture[str]):
     assert "| ddpg | 0 | 1 | 1 | 1 | 0 |" in capsys.readouterr().out
 
 
+def test_analyze_joins_the_chosen_methods_of_other_folders(tmp_path: Path):
+    up, down = (np.column_stack([np.full(10, 0.5), np.linspace(0.0, y, 10)]) for y in (3.0, -3.0))
+    _fake_run(tmp_path / "screen", "weak", 2, [0.0, 0.0], [down, down], corrected=0)
+    _fake_run(tmp_path / "grid", "default", 2, [1000.0, 1000.0], [up, up], corrected=0)
+    _fake_run(tmp_path / "grid", "ddpg", 0, [0.0], [up], corrected=0)
+    report = analyze(tmp_path / "screen", also=[tmp_path / "grid"], methods=["weak", "default"])
+    # method, seed, episodes, targets reached, ..., the last episodes' max y: the grid's ddpg left out
+    assert "| default | 2 | 2 | 2 |" in report and "| weak | 2 | 2 | 0 |" in report and "ddpg" not in report
+    assert (tmp_path / "screen" / "heights.png").stat().st_size > 10_000 and not (tmp_path / "grid" / "heights.png").exists()
+    with pytest.raises(ValueError, match="no finished run of the methods"):
+        analyze(tmp_path / "screen", methods=["default"])
+
+
 def test_the_executed_action_method_stores_the_layers_action(tmp_path: Path, monkeypatch: pytest.MonkeyPatch):
     passed: dict[str, object] = {}
     train = experiments.train_agent
