@@ -185,9 +185,9 @@ def one_row_sample(
     mu: list[float], offset: list[float], g: list[list[float]], values: list[float], low: list[float], high: list[float]
 ) -> tuple[list[float], int, list[float]] | None:
     """
-    :func:`one_row` for one small sample on Python floats, its common case only: the row of the largest
-    ``λ_i = v_i / g_iᵀg_i``, the point ``mu - λ g_i`` kept if it lies inside the box and meets the KKT conditions (the
-    same tolerance), where it is the exact QP's optimum.
+    :func:`one_row` for one small sample on Python floats: the row of the largest ``λ_i = v_i / g_iᵀg_i``, the point
+    ``mu - λ g_i`` (the components it pushes past the box held at their bounds, :func:`_held_at_bounds_sample`) kept if
+    it meets the KKT conditions (the same tolerance), where it is the exact QP's optimum.
 
     >>> one_row_sample([1.0, 1.0], [-1.0], [[1.0, 1.0]], [1.0], [-1.0, -1.0], [1.0, 1.0])  # a_0 + a_1 <= 1
     ([0.5, 0.5], 0, [0.0])
@@ -199,7 +199,8 @@ def one_row_sample(
     :param low: the lower bound of the box (d,)
     :param high: the upper bound (d,)
     :return: the action, its active row and the rows' values ``offset + g a`` there, or None where the closed form does
-        not settle the sample (a bound reached, another row crossed, a crossed row that cannot act): a solver's case
+        not settle the sample (another row crossed, a crossed row that cannot act, the box's conditions not met): a
+        solver's case
     """
     best, lam = -1, 0.0
     for i, value in enumerate(values):
@@ -213,11 +214,53 @@ def one_row_sample(
         return None
     action = [m - lam * x for m, x in zip(mu, g[best], strict=True)]
     if not (all(map(le, low, action)) and all(map(le, action, high))):
-        return None
+        held = _held_at_bounds_sample(mu, values[best], g[best], action, low, high)
+        if held is None:
+            return None
+        action = held
     after = [o + sum(map(mul, row, action)) for o, row in zip(offset, g, strict=True)]
     if max(after) > 0.0 and not _meets_kkt(mu, offset, g, after):  # at or below 0 everywhere: met at any tolerance
         return None
     return action, best, after
+
+
+def _held_at_bounds_sample(
+    mu: list[float], value: float, row: list[float], action: list[float], low: list[float], high: list[float]
+) -> list[float] | None:
+    """
+    :func:`_held_at_bounds` for one sample on Python floats: the components that ``mu - λ g`` pushed past the box held
+    at their bounds, λ recomputed on the others, kept if the free ones stay inside the box and the held ones'
+    multipliers are >= 0 (to ``_KKT_TOL · (1 + ‖mu‖_∞)``, the least of :func:`one_row`'s tolerances) and the row still
+    acts (λ > 0).
+
+    :param mu: the proposed action (d,)
+    :param value: the row's value at mu
+    :param row: its gradient (d,)
+    :param action: ``mu - λ g`` (d,), outside the box
+    :param low: the lower bound of the box (d,)
+    :param high: the upper bound (d,)
+    :return: the action, or None where this does not settle the sample
+    """
+    bound = [min(max(a, lo), hi) for a, lo, hi in zip(action, low, high, strict=True)]
+    held = [b != a for a, b in zip(action, bound, strict=True)]
+    excess = value + sum(x * (b - m) for x, b, m, h in zip(row, bound, mu, held, strict=True) if h)
+    free_norm = sum(x * x for x, h in zip(row, held, strict=True) if not h)
+    if excess <= 0.0 or free_norm <= _EPS:
+        return None  # the box alone, or no component left to act: the solver's case
+    lam = excess / free_norm
+    tol = _KKT_TOL * (1.0 + max(max(mu), -min(mu)))
+    out = []
+    for m, x, b, h, lo, hi in zip(mu, row, bound, held, low, high, strict=True):
+        if h:  # its multiplier, (m - b - λ x) towards the bound it is held at, must be >= 0
+            if (m - b - lam * x) * (1.0 if b >= hi else -1.0) < -tol:
+                return None
+            out.append(b)
+        else:
+            a = m - lam * x
+            if a < lo - tol or a > hi + tol:
+                return None
+            out.append(min(max(a, lo), hi))
+    return out
 
 
 def _meets_kkt(mu: list[float], offset: list[float], g: list[list[float]], after: list[float]) -> bool:
