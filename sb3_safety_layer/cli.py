@@ -441,6 +441,13 @@ def _velocity_flags(sub: argparse.ArgumentParser) -> None:
         metavar="SHARE",
         help="calibrate the refits' margin on this share of the transitions nearest the limit (e.g. 0.1)",
     )
+    sub.add_argument(
+        "--actor-penalty",
+        type=float,
+        default=defaults["actor_penalty"],
+        metavar="KAPPA",
+        help="layer_last: the weight of the actor's penalty on proposals beyond the linearised constraints",
+    )
     _add_constraint_flag(sub)
     sub.set_defaults(run=velocity_command)
 

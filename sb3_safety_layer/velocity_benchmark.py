@@ -84,6 +84,8 @@ class BenchmarkRun:
         the limit
     :param constraint_fn: for an env without constraint info: the dotted path ``"module:function"`` of its
         ``constraint_fn(obs, info)`` (:class:`~sb3_safety_layer.constraints.ConstraintWrapper`), or None
+    :param actor_penalty: ``layer_last``: κ of the actor's penalty (``docs/VELOCITY.md``: with SAC on Hopper, 10
+        made the critic diverge and 0 did not)
     :raises ValueError: ``steps`` not above ``learning_starts`` (every step would be a random action)
     """
 
@@ -100,6 +102,7 @@ class BenchmarkRun:
     refit_trigger: float | None = TRIGGER_ALPHA
     margin_near: float | None = None
     constraint_fn: str | None = None
+    actor_penalty: float = DEFAULT_ACTOR_PENALTY
 
     def __post_init__(self) -> None:
         if self.steps <= self.learning_starts:
@@ -131,7 +134,7 @@ def _agent(run: BenchmarkRun, env: gym.Env) -> BaseAlgorithm:
     if run.method == "layer_last":
         kwargs.update(
             policy=SafeSACPolicy if run.algo == "sac" else SafeTD3Policy,
-            policy_kwargs=dict(last_layer=True, actor_penalty=DEFAULT_ACTOR_PENALTY),
+            policy_kwargs=dict(last_layer=True, actor_penalty=run.actor_penalty),
             replay_buffer_class=ExecutedActionReplayBuffer,
         )
     return ALGOS[run.algo](env=env, seed=run.seed, verbose=0, tensorboard_log=str(run.folder / "tb"), **kwargs)
@@ -147,10 +150,15 @@ def train_run(run: BenchmarkRun) -> dict[str, Any]:
     result_path = run.folder / RESULT_FILE
     if result_path.is_file():
         finished = dict(json.loads(result_path.read_text()))
-        if finished.get("constraint_fn") != run.constraint_fn:
+        expected = asdict(run)
+        del expected["out"]  # a moved folder is the same run
+        differ = [
+            f"{key} {finished[key]!r}, not {value!r}" for key, value in expected.items() if finished.get(key, value) != value
+        ]
+        if differ or finished.get("constraint_fn") != run.constraint_fn:
             raise ValueError(
-                f"{result_path} holds a run with constraint_fn {finished.get('constraint_fn')!r}, not "
-                f"{run.constraint_fn!r}: write the runs of another constraint into another output folder"
+                f"{result_path} holds a run of other settings ({'; '.join(differ) or 'constraint_fn'}): write these runs "
+                "into another output folder"
             )
         return finished
     if run.algo not in ALGOS or run.method not in METHODS:
@@ -357,6 +365,7 @@ def velocity_command(args: argparse.Namespace) -> int:
         refit_trigger=args.refit_trigger,
         margin_near=args.margin_near,
         constraint_fn=args.constraint_fn,
+        actor_penalty=args.actor_penalty,
     )
     runs = [
         BenchmarkRun(env_id, algo, method, seed, **settings)

@@ -62,12 +62,15 @@ def test_summary_table_keeps_runs_of_different_lengths_apart():
     assert "| 1 | 30000 | 1300 | 4.33 % |" in rows[0] and "| 1 | 40000 | 1000 | 2.50 % |" in rows[1]
 
 
-def test_velocity_with_the_layer_as_the_actors_last_layer(tmp_path):
+def test_velocity_with_the_layer_as_the_actors_last_layer(tmp_path, capsys):
     out = tmp_path / "velocity"
     assert main([*ARGS, "--algos", "sac", "--methods", "layer_last", "--out", str(out)]) == 0
     result = json.loads((out / "SB3SafeHopperVelocity-v0" / "sac_layer_last" / "seed_0" / "result.json").read_text())
     assert result["method"] == "layer_last" and result["steps"] == 600 and len(result["refits"]) == 1
+    assert result["actor_penalty"] == 10.0  # the default κ
     assert "layer_last" in (out / "summary.md").read_text()
+    assert main([*ARGS, "--algos", "sac", "--methods", "layer_last", "--actor-penalty", "0", "--out", str(out)]) == 2
+    assert "holds a run of other settings (actor_penalty 10.0, not 0.0)" in capsys.readouterr().err
 
 
 def test_velocity_on_a_ray_cluster_with_the_period_alone_and_the_near_margin(tmp_path):
