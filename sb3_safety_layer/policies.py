@@ -227,7 +227,8 @@ class SquashedGaussianLastLayer:
     """
     The safety layer as the last layer of a squashed-Gaussian actor (SAC's, TQC's: put this class first among the
     bases), on the sampled (squashed) action; the log-probability is that of the sample, as SB3 computes it (see
-    :class:`~sb3_safety_layer.last_layer.SafetyCorrection`).
+    :class:`~sb3_safety_layer.last_layer.SafetyCorrection`). The actor penalty acts on the squashed sample, not
+    before the tanh as for the deterministic actors.
 
     :param correction: the differentiable correction
     :param kwargs: keyword arguments of the actor
@@ -246,7 +247,10 @@ class SquashedGaussianLastLayer:
     def action_log_prob(self, obs: PyTorchObs) -> tuple[th.Tensor, th.Tensor]:
         assert isinstance(obs, th.Tensor), "the safety layer reads a flat observation"
         actions, log_prob = super().action_log_prob(obs)  # type: ignore[misc]
-        return self.correction(obs, actions, self.action_dist.gaussian_actions), log_prob
+        # The penalty acts on the squashed sample (tanh's slope scales it): on the pre-tanh sample, as for the
+        # deterministic actors, a row that no action can meet pushed it outwards without bound and SAC's critic
+        # diverged on Hopper (docs/VELOCITY.md).
+        return self.correction(obs, actions, actions), log_prob
 
 
 class SafeSACActor(SquashedGaussianLastLayer, SACActor):

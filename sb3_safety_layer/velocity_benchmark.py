@@ -84,8 +84,7 @@ class BenchmarkRun:
         the limit
     :param constraint_fn: for an env without constraint info: the dotted path ``"module:function"`` of its
         ``constraint_fn(obs, info)`` (:class:`~sb3_safety_layer.constraints.ConstraintWrapper`), or None
-    :param actor_penalty: ``layer_last``: κ of the actor's penalty (``docs/VELOCITY.md``: with SAC on Hopper, 10
-        made the critic diverge and 0 did not)
+    :param actor_penalty: ``layer_last``: κ of the actor's penalty (``docs/safety_layer.md``)
     :raises ValueError: ``steps`` not above ``learning_starts`` (every step would be a random action)
     """
 

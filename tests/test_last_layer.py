@@ -228,6 +228,25 @@ def test_the_last_layer_agent_executes_safe_actions_and_saves(algo: type, ball_m
     np.testing.assert_allclose(loaded.predict(at_face, deterministic=True)[0], action)
 
 
+def test_sacs_penalty_acts_on_the_squashed_sample(ball_model: Path):
+    """SAC's penalty reaches the Gaussian sample through tanh's slope (on the pre-tanh sample it diverged on Hopper)."""
+    agent = SAC(
+        SafeSACPolicy,
+        _safe_env(SafetySignalModel.load(ball_model)),
+        policy_kwargs=dict(safety_model=str(ball_model), actor_penalty=1.0, last_layer=False),
+        seed=0,
+    )
+    actor = agent.actor
+    obs = th.as_tensor(np.tile([0.9, 0.0, 0.5, -0.8, 0.0], (4, 1)).astype(np.float32))  # at the upper face
+    th.manual_seed(0)
+    actions, _ = actor.action_log_prob(obs)
+    (grad,) = th.autograd.grad(actions.sum() * 0.0, actor.action_dist.gaussian_actions)
+    offset, g = actor.correction.rows(obs.double().numpy())
+    extra = actor.correction._penalty_gradient(actions.detach().double().numpy(), offset, g)
+    assert np.abs(extra).sum() > 0  # the proposals cross the face
+    np.testing.assert_allclose(grad.double().numpy(), extra * (1.0 - actions.detach().double().numpy() ** 2), rtol=1e-4)
+
+
 def test_the_last_layer_policy_needs_the_constraint_observation(ball_model: Path):
     env = SafetyLayerWrapper(gym.make("Ball1D-v0"), str(ball_model))
     with pytest.raises(ValueError, match="ConstraintObservationWrapper"):
