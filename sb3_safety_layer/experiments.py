@@ -55,6 +55,17 @@ class Method(NamedTuple):
     correction_penalty: float = 0.0  # the weight of CorrectionPenaltyWrapper, 0 for none
 
 
+def _last_layer(**critic_kwargs: Any) -> Method:
+    """:return: the layer as the actor's last layer with the default penalty, and these changes to the critic"""
+    return Method(
+        "qp",
+        learning="last_layer",
+        actor_penalty=DEFAULT_ACTOR_PENALTY,
+        actor_penalty_scale="constant",
+        critic_kwargs=critic_kwargs or None,
+    )
+
+
 #: method name -> what it adds
 METHODS: dict[str, Method] = {
     "ddpg": Method(None),
@@ -64,47 +75,16 @@ METHODS: dict[str, Method] = {
     "safety_layer_executed": Method("qp", learning="executed"),
     "safety_layer_last": Method("qp", learning="last_layer"),
     "safety_layer_last_penalty": Method("qp", learning="last_layer", actor_penalty=1.0, actor_penalty_scale="constant"),
-    "safety_layer_last_penalty10": Method(
-        "qp", learning="last_layer", actor_penalty=DEFAULT_ACTOR_PENALTY, actor_penalty_scale="constant"
-    ),
+    "safety_layer_last_penalty10": _last_layer(),
     "safety_layer_last_scaled": Method(
         "qp", learning="last_layer", actor_penalty=DEFAULT_ACTOR_PENALTY, actor_penalty_scale="critic"
     ),
-    "safety_layer_last_penalty10_nodecay": Method(
-        "qp",
-        learning="last_layer",
-        actor_penalty=DEFAULT_ACTOR_PENALTY,
-        actor_penalty_scale="constant",
-        critic_kwargs={"critic_weight_decay": 0.0},
-    ),
-    "safety_layer_last_penalty10_adamw": Method(
-        "qp",
-        learning="last_layer",
-        actor_penalty=DEFAULT_ACTOR_PENALTY,
-        actor_penalty_scale="constant",
-        critic_kwargs={"decoupled_weight_decay": True},
-    ),
-    "safety_layer_last_penalty10_decay1e-3": Method(
-        "qp",
-        learning="last_layer",
-        actor_penalty=DEFAULT_ACTOR_PENALTY,
-        actor_penalty_scale="constant",
-        critic_kwargs={"critic_weight_decay": 1e-3},
-    ),
-    "safety_layer_last_penalty10_decay3e-3": Method(
-        "qp",
-        learning="last_layer",
-        actor_penalty=DEFAULT_ACTOR_PENALTY,
-        actor_penalty_scale="constant",
-        critic_kwargs={"critic_weight_decay": 3e-3},
-    ),
-    "safety_layer_last_penalty10_layernorm": Method(
-        "qp",
-        learning="last_layer",
-        actor_penalty=DEFAULT_ACTOR_PENALTY,
-        actor_penalty_scale="constant",
-        critic_kwargs={"critic_weight_decay": 0.0, "critic_layer_norm": True},
-    ),
+    # the screens of the critic (docs/RESULTS.md, "Every weaker critic learns Ball-3D")
+    "safety_layer_last_penalty10_nodecay": _last_layer(critic_weight_decay=0.0),
+    "safety_layer_last_penalty10_adamw": _last_layer(decoupled_weight_decay=True),
+    "safety_layer_last_penalty10_decay1e-3": _last_layer(critic_weight_decay=1e-3),
+    "safety_layer_last_penalty10_decay3e-3": _last_layer(critic_weight_decay=3e-3),
+    "safety_layer_last_penalty10_layernorm": _last_layer(critic_weight_decay=0.0, critic_layer_norm=True),
     "safety_layer_executed_penalty": Method("qp", learning="executed", actor_penalty=1.0, actor_penalty_scale="constant"),
     "safety_layer_penalty": Method("qp", correction_penalty=0.1),
 }
