@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 from gymnasium import spaces
-from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.buffers import NStepReplayBuffer, ReplayBuffer
 from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_safety_layer.info_keys import ACTION_EXECUTED
@@ -60,6 +60,14 @@ class ExecutedActionReplayBuffer(ReplayBuffer):
     ) -> None:
         assert isinstance(self.action_space, spaces.Box)
         super().add(obs, next_obs, executed_actions(infos, self.action_space), reward, done, infos)
+
+
+class ExecutedActionNStepReplayBuffer(ExecutedActionReplayBuffer, NStepReplayBuffer):
+    """
+    :class:`ExecutedActionReplayBuffer` with SB3's n-step returns (``NStepReplayBuffer``): the critic's target sums
+    the next ``n_steps`` rewards (up to the episode's end) before it bootstraps. Use it with
+    ``replay_buffer_class=ExecutedActionNStepReplayBuffer, replay_buffer_kwargs={"n_steps": n, "gamma": gamma}``.
+    """
 
 
 class ExecutedActionCallback(BaseCallback):

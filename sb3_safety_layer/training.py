@@ -19,7 +19,7 @@ from stable_baselines3.common.callbacks import BaseCallback, StopTrainingOnMaxEp
 from stable_baselines3.common.monitor import Monitor
 from threadpoolctl import threadpool_limits
 
-from sb3_safety_layer.buffers import ExecutedActionReplayBuffer
+from sb3_safety_layer.buffers import ExecutedActionNStepReplayBuffer, ExecutedActionReplayBuffer
 from sb3_safety_layer.callbacks import EvaluationEpisodeCallback, SafetyMetricsCallback, TrajectoryRecorder
 from sb3_safety_layer.constraints import make_constrained_env
 from sb3_safety_layer.info_keys import MONITOR_INFO_KEYWORDS
@@ -44,8 +44,9 @@ DEFAULT_ACTOR_PENALTY = 10.0
 DEFAULT_LEARNING = "last_layer"
 #: The critic's settings that :func:`algo_kwargs` can change from the paper's DDPG (and TD3):
 #: :class:`~sb3_safety_layer.policies.PaperDDPGPolicy`'s ``critic_weight_decay`` (paper: 0.01), ``decoupled_weight_decay``
-#: (AdamW) and ``critic_layer_norm``
-CRITIC_OPTIONS = ("critic_weight_decay", "decoupled_weight_decay", "critic_layer_norm")
+#: (AdamW) and ``critic_layer_norm``; and ``n_steps``, the critic's target an n-step return (paper: 1; SB3's
+#: ``NStepReplayBuffer``, or :class:`ExecutedActionNStepReplayBuffer` for the critic on the executed action)
+CRITIC_OPTIONS = ("critic_weight_decay", "decoupled_weight_decay", "critic_layer_norm", "n_steps")
 
 
 def make_env(
@@ -128,8 +129,8 @@ def algo_kwargs(
     :param actor_penalty: κ, the weight of the actor's penalty on proposals beyond the linearised constraints
     :param actor_penalty_scale: how κ is scaled (:data:`~sb3_safety_layer.last_layer.PENALTY_SCALES`); None: the
         policy's default
-    :param critic_kwargs: DDPG and TD3: changes to the paper's critic, some of :data:`CRITIC_OPTIONS`
-        (:class:`~sb3_safety_layer.policies.PaperDDPGPolicy`'s arguments), or None for the paper's
+    :param critic_kwargs: changes to the paper's critic, some of :data:`CRITIC_OPTIONS` (all but ``n_steps`` are
+        :class:`~sb3_safety_layer.policies.PaperDDPGPolicy`'s arguments: DDPG and TD3 only), or None for the paper's
     :return: the keyword arguments of the algorithm: the paper's for DDPG (and TD3, with two critics), SB3's for SAC;
         with ``last_layer`` or the penalty, a policy of :mod:`sb3_safety_layer.policies` that
         :class:`~sb3_safety_layer.last_layer.LastLayerCallback` binds to the env's layer
@@ -139,8 +140,16 @@ def algo_kwargs(
     kwargs: dict[str, Any] = {"policy": "MlpPolicy"} if algo == "sac" else paper_ddpg_kwargs(action_dim, noise_dt=noise_dt)
     if algo == "td3":
         kwargs["policy_kwargs"] = {"n_critics": 2}
+    critic_kwargs = dict(critic_kwargs or {})
+    n_steps = critic_kwargs.pop("n_steps", 1)
+    if not isinstance(n_steps, int) or isinstance(n_steps, bool) or n_steps < 1:
+        raise ValueError(f"n_steps must be an int of at least 1, got {n_steps!r}")
     if learning != "proposed":
-        kwargs["replay_buffer_class"] = ExecutedActionReplayBuffer
+        kwargs["replay_buffer_class"] = ExecutedActionReplayBuffer if n_steps == 1 else ExecutedActionNStepReplayBuffer
+        if n_steps > 1:
+            kwargs["replay_buffer_kwargs"] = {"n_steps": n_steps, "gamma": kwargs.get("gamma", 0.99)}
+    elif n_steps > 1:
+        kwargs["n_steps"] = n_steps
     if needs_constraint_observation(learning, actor_penalty):
         kwargs["policy"] = SafeSACPolicy if algo == "sac" else SafePaperDDPGPolicy
         kwargs["policy_kwargs"] = dict(
@@ -153,7 +162,7 @@ def algo_kwargs(
         if unknown:
             raise ValueError(f"unknown critic options {unknown}, expected some of {list(CRITIC_OPTIONS)}")
         if algo == "sac":
-            raise ValueError(f"the critic options are settings of the paper's DDPG and TD3, not SAC's: {critic_kwargs}")
+            raise ValueError(f"these critic options are settings of the paper's DDPG and TD3, not SAC's: {critic_kwargs}")
         kwargs["policy_kwargs"] = dict(kwargs.get("policy_kwargs", {}), **critic_kwargs)
     return kwargs
 
@@ -327,7 +336,7 @@ def train_agent(
         (needs the layer); None: :data:`DEFAULT_ACTOR_PENALTY` with a layer, 0 without
     :param actor_penalty_scale: how κ is scaled (:data:`~sb3_safety_layer.last_layer.PENALTY_SCALES`); None: the
         policy's default
-    :param critic_kwargs: DDPG and TD3: changes to the paper's critic (see :func:`algo_kwargs`), or None
+    :param critic_kwargs: changes to the paper's critic (see :func:`algo_kwargs`), or None
     :param correction_penalty: the weight of a penalty on the layer's corrections
         (:class:`~sb3_safety_layer.shaping.CorrectionPenaltyWrapper`), 0 for none
     :param eval_episodes: after each training episode, one deterministic episode on a second env built like the

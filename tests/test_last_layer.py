@@ -15,7 +15,7 @@ from stable_baselines3 import DDPG, SAC, TD3
 import sb3_safety_layer  # noqa: F401  (registers the envs)
 from sb3_safety_layer import SafetyLayer, SafetyLayerWrapper, SafetySignalModel
 from sb3_safety_layer.active_set import solve_batch
-from sb3_safety_layer.buffers import ExecutedActionReplayBuffer
+from sb3_safety_layer.buffers import ExecutedActionNStepReplayBuffer, ExecutedActionReplayBuffer
 from sb3_safety_layer.contrib import SafeTQCActor, SafeTQCPolicy
 from sb3_safety_layer.last_layer import PENALTY_SCALES, ConstraintObservationWrapper, LastLayerCallback, SafetyCorrection
 from sb3_safety_layer.policies import SafeActor, SafePaperDDPGPolicy, SafeSACActor, SafeSACPolicy, SafeTD3Policy
@@ -292,6 +292,25 @@ def test_learning_ways_are_one_argument_apart():
         algo_kwargs("sac", 1, critic_kwargs={"critic_weight_decay": 0.0})
     with pytest.raises(ValueError, match=r"unknown critic options \['weight_decay'\]"):
         algo_kwargs("ddpg", 1, critic_kwargs={"weight_decay": 0.0})
+
+
+def test_an_n_step_critic_learns_from_executed_n_step_returns(ball_model: Path):
+    model = SafetySignalModel.load(ball_model)
+    env = ConstraintObservationWrapper(SafetyLayerWrapper(gym.make("Ball1D-v0"), model))
+    kwargs = algo_kwargs("ddpg", 1, learning="last_layer", critic_kwargs={"n_steps": 3})
+    agent = DDPG(env=env, learning_starts=60, seed=0, **kwargs)
+    agent.learn(80, callback=LastLayerCallback())
+    buffer = agent.replay_buffer
+    assert isinstance(buffer, ExecutedActionNStepReplayBuffer) and isinstance(buffer, ExecutedActionReplayBuffer)
+    samples = buffer._get_samples(np.array([10, 40]))
+    rewards = buffer.rewards[:, 0]
+    expected = [sum(0.99**k * rewards[i + k] for k in range(3)) for i in (10, 40)]
+    np.testing.assert_allclose(samples.rewards.numpy()[:, 0], expected, rtol=1e-5)
+    np.testing.assert_allclose(samples.discounts.numpy()[:, 0], 0.99**3, rtol=1e-6)
+    assert algo_kwargs("ddpg", 1, critic_kwargs={"n_steps": 3})["n_steps"] == 3  # the proposed action: SB3's own
+    for bad in (0, 2.5, True):
+        with pytest.raises(ValueError, match="n_steps must be an int"):
+            algo_kwargs("ddpg", 1, learning="executed", critic_kwargs={"n_steps": bad})
 
 
 def test_the_last_layer_with_several_envs_and_a_saved_buffer(ball_model: Path, tmp_path: Path):
