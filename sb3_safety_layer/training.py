@@ -44,9 +44,10 @@ DEFAULT_ACTOR_PENALTY = 10.0
 DEFAULT_LEARNING = "last_layer"
 #: The critic's settings that :func:`algo_kwargs` can change from the paper's DDPG (and TD3):
 #: :class:`~sb3_safety_layer.policies.PaperDDPGPolicy`'s ``critic_weight_decay`` (paper: 0.01), ``decoupled_weight_decay``
-#: (AdamW) and ``critic_layer_norm``; and ``n_steps``, the critic's target an n-step return (paper: 1; SB3's
-#: ``NStepReplayBuffer``, or :class:`ExecutedActionNStepReplayBuffer` for the critic on the executed action)
-CRITIC_OPTIONS = ("critic_weight_decay", "decoupled_weight_decay", "critic_layer_norm", "n_steps")
+#: (AdamW) and ``critic_layer_norm``; ``n_steps``, the critic's target an n-step return (paper: 1; SB3's
+#: ``NStepReplayBuffer``, or :class:`ExecutedActionNStepReplayBuffer` for the critic on the executed action); and
+#: ``tau``, the target networks' update rate (paper: 0.001; SB3's default 0.005)
+CRITIC_OPTIONS = ("critic_weight_decay", "decoupled_weight_decay", "critic_layer_norm", "n_steps", "tau")
 
 
 def make_env(
@@ -129,7 +130,7 @@ def algo_kwargs(
     :param actor_penalty: κ, the weight of the actor's penalty on proposals beyond the linearised constraints
     :param actor_penalty_scale: how κ is scaled (:data:`~sb3_safety_layer.last_layer.PENALTY_SCALES`); None: the
         policy's default
-    :param critic_kwargs: changes to the paper's critic, some of :data:`CRITIC_OPTIONS` (all but ``n_steps`` are
+    :param critic_kwargs: changes to the paper's critic, some of :data:`CRITIC_OPTIONS` (all but ``n_steps`` and ``tau`` are
         :class:`~sb3_safety_layer.policies.PaperDDPGPolicy`'s arguments: DDPG and TD3 only), or None for the paper's
     :return: the keyword arguments of the algorithm: the paper's for DDPG (and TD3, with two critics), SB3's for SAC;
         with ``last_layer`` or the penalty, a policy of :mod:`sb3_safety_layer.policies` that
@@ -144,6 +145,11 @@ def algo_kwargs(
     n_steps = critic_kwargs.pop("n_steps", 1)
     if not isinstance(n_steps, int) or isinstance(n_steps, bool) or n_steps < 1:
         raise ValueError(f"n_steps must be an int of at least 1, got {n_steps!r}")
+    if "tau" in critic_kwargs:
+        tau = critic_kwargs.pop("tau")
+        if not isinstance(tau, float | int) or not 0.0 < tau <= 1.0:
+            raise ValueError(f"tau must be a number in (0, 1], got {tau!r}")
+        kwargs["tau"] = float(tau)
     if learning != "proposed":
         kwargs["replay_buffer_class"] = ExecutedActionReplayBuffer if n_steps == 1 else ExecutedActionNStepReplayBuffer
         if n_steps > 1:

@@ -313,6 +313,16 @@ def test_an_n_step_critic_learns_from_executed_n_step_returns(ball_model: Path):
             algo_kwargs("ddpg", 1, learning="executed", critic_kwargs={"n_steps": bad})
 
 
+def test_the_target_networks_rate_is_one_argument_away():
+    kwargs = algo_kwargs("ddpg", 1, learning="last_layer", critic_kwargs={"critic_weight_decay": 0.0, "tau": 0.005})
+    agent = DDPG(env=ConstraintObservationWrapper(gym.make("Ball1D-v0")), **kwargs)
+    assert agent.tau == 0.005 and agent.critic.optimizer.param_groups[0]["weight_decay"] == 0.0
+    assert algo_kwargs("ddpg", 1)["tau"] == 0.001  # the paper's
+    for bad in (0.0, 1.5, "0.1"):
+        with pytest.raises(ValueError, match="tau must be a number in"):
+            algo_kwargs("ddpg", 1, critic_kwargs={"tau": bad})
+
+
 def test_the_last_layer_with_several_envs_and_a_saved_buffer(ball_model: Path, tmp_path: Path):
     from stable_baselines3.common.env_util import make_vec_env
 
