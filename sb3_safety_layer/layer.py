@@ -37,6 +37,7 @@ from sb3_safety_layer.model import SafetySignalModel
 from sb3_safety_layer.projection import all_finite, feasible_sample, needs_correction
 
 MODES = ("qp", "dalal")
+_FLOAT64 = np.dtype(np.float64)
 
 
 def check_margin(margin: float | Sequence[float], model: SafetySignalModel) -> np.ndarray:
@@ -327,7 +328,7 @@ class SafetyLayer:
         :return: the rows ``offset + g a <= 0`` of each sample, one model pass for the batch: offsets
             ``c + h + margin`` (B, H * K) and gradients ``g`` (B, H * K, d)
         """
-        g, h = self.model.predict_rows(np.asarray(obs, dtype=np.float64))
+        g, h = self.model.predict_rows(obs, _FLOAT64)
         offset = self.model.tile(constraints) + self.margin
         if h is not None:
             offset += h

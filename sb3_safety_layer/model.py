@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import itertools
 import math
+from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
@@ -24,6 +25,19 @@ from torch import nn
 from sb3_safety_layer.save_util import read_model_file, space_from_dict, space_to_dict, write_model_file
 
 ACTIVATIONS: dict[str, type[nn.Module]] = {"relu": nn.ReLU, "tanh": nn.Tanh, "elu": nn.ELU}
+# The activations that map 1 to 1: a hidden unit held at 1 stays 1, so the numpy pass carries each layer's bias as a
+# row of its weights (one product a layer, no sum).
+_KEEP_ONE = frozenset({"relu", "elu"})
+#: The numpy pass's layers: each weight, with the bias that is not a row of it (or None).
+NumpyLayers = list[tuple[np.ndarray, np.ndarray | None]]
+
+
+@lru_cache(maxsize=16)
+def _ones(size: int) -> np.ndarray:
+    """:return: a column of ``size`` ones (cached, read-only): the constant input that carries the first layer's bias"""
+    ones = np.ones((size, 1))
+    ones.flags.writeable = False
+    return ones
 
 
 def _check_box(space: gym.Space, what: str) -> spaces.Box:
@@ -110,7 +124,7 @@ class SafetySignalModel(nn.Module):
         self.register_buffer("delta_scale", th.ones(self.num_outputs))
         self.margin = np.zeros(self.num_outputs)
         self.margin_level: float | None = None
-        self._numpy_params: dict[np.dtype, list[np.ndarray]] = {}
+        self._numpy_params: dict[np.dtype, NumpyLayers] = {}
         self.reset_parameters()
         self.register_load_state_dict_post_hook(lambda module, _: module.invalidate_cache())
 
@@ -168,24 +182,28 @@ class SafetySignalModel(nn.Module):
             h = np.zeros(g.shape[:-1], dtype=g.dtype)
         return (g[0], h[0]) if single else (g, h)
 
-    def predict_rows(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+    def predict_rows(self, obs: np.ndarray, dtype: np.dtype | None = None) -> tuple[np.ndarray, np.ndarray | None]:
         """
         :meth:`predict` on trusted input, the layer's call at every step.
 
-        :param obs: a batch of observations (B, obs_dim), float64 (or float32: see :meth:`predict`)
+        :param obs: a batch of observations (B, obs_dim)
+        :param dtype: the precision of the pass, a ``np.dtype`` (float64, or float32: see :meth:`predict`); None for
+            that of ``obs``
         :return: ``g`` (B, H * K, |A|) and the drift ``h`` (B, H * K), or None without the drift term
         """
-        layers = self._numpy_params.get(obs.dtype) or self._numpy_parameters(obs.dtype)  # by dtype: its .name costs µs
+        dtype = obs.dtype if dtype is None else dtype
+        layers = self._numpy_params.get(dtype) or self._numpy_parameters(dtype)  # by dtype: its .name costs µs
         size, rows = len(obs), self.num_outputs
-        x = np.dot(obs, layers[0])  # all first layers at once (np.dot: less dispatch than @ on a 2d product)
-        x += layers[1]
+        # all first layers at once, the bias carried by a column of ones (np.dot: less dispatch than @ on a 2d product)
+        x = np.dot(np.concatenate((obs, _ones(size)), axis=1, dtype=dtype), layers[0][0])
         # (H * K, B, hidden): one product per network (for one sample a reshape, no transpose)
         x = x.reshape(rows, 1, -1) if size == 1 else x.reshape(size, rows, -1).transpose(1, 0, 2)
         relu = self.activation == "relu"
-        for i in range(2, len(layers), 2):
+        for weight, bias in layers[1:]:
             x = np.maximum(x, 0.0, out=x) if relu else self._numpy_activation(x)
-            x = x @ layers[i]  # (H * K, B, in) @ (H * K, in, out)
-            x += layers[i + 1]
+            x = x @ weight  # (H * K, B, in) @ (H * K, in, out)
+            if bias is not None:
+                x += bias
         out = x.reshape(1, rows, -1) if size == 1 else x.transpose(1, 0, 2)
         d = self.action_dim
         return (out[..., :d], out[..., d]) if self.drift else (out, None)
@@ -200,27 +218,47 @@ class SafetySignalModel(nn.Module):
     def _numpy_activation(self, x: np.ndarray) -> np.ndarray:
         return self.activation_fn(th.from_numpy(x)).numpy()
 
-    def _numpy_parameters(self, dtype: np.dtype) -> list[np.ndarray]:
+    def _numpy_parameters(self, dtype: np.dtype) -> NumpyLayers:
         """
         :param dtype: their precision
-        :return: the weights and biases of each layer, the standardisation folded into the first layer
-            (``W / std``, ``b - (mean / std) W``) and the output scale into the last, the first layer of the H * K
-            networks concatenated; cached until the weights change
+        :return: each layer's weight and bias, the standardisation folded into the first layer (``W / std``,
+            ``b - (mean / std) W``) and the output scale into the last; cached until the weights change. Each bias is
+            a last row of its weight, the input's constant 1 (the first layer's: a column of ones beside the
+            observations; a hidden layer's: one more unit per network, held at 1 where the activation keeps 1), else
+            (tanh) added after the product; the first layers of the H * K networks side by side,
+            (obs_dim + 1, H * K * width)
         """
         if dtype not in self._numpy_params:
             with th.no_grad():
-                params = [t.detach().cpu().double() for pair in zip(self.weights, self.biases, strict=True) for t in pair]
+                weights = [w.detach().cpu().double() for w in self.weights]
+                biases = [b.detach().cpu().double() for b in self.biases]
                 inv_std = 1.0 / self.obs_std.double()
-                params[1] = params[1] - th.einsum("i,kio->ko", self.obs_mean.double() * inv_std, params[0])[:, None, :]
-                params[0] = params[0] * inv_std[None, :, None]
+                biases[0] = biases[0] - th.einsum("i,kio->ko", self.obs_mean.double() * inv_std, weights[0])[:, None, :]
+                weights[0] = weights[0] * inv_std[None, :, None]
                 scale = self.delta_scale.double()[:, None, None]
-                params[-2], params[-1] = params[-2] * scale, params[-1] * scale
-                # the first layers of all networks side by side: (in, H * K * out) and (1, H * K * out) (a bias of
-                # the product's shape adds in half the time of a broadcast one on a batch of one)
-                params[0] = params[0].permute(1, 0, 2).reshape(self.obs_dim, -1)
-                params[1] = params[1].reshape(1, -1)
-                self._numpy_params[dtype] = [t.numpy().astype(dtype) for t in params]
+                weights[-1], biases[-1] = weights[-1] * scale, biases[-1] * scale
+                layers = [self._folded(weights, biases, i) for i in range(len(weights))]
+                first = layers[0][0]
+                layers[0] = (first.permute(1, 0, 2).reshape(first.shape[1], -1), None)
+                self._numpy_params[dtype] = [
+                    (w.numpy().astype(dtype), None if b is None else b.numpy().astype(dtype)) for w, b in layers
+                ]
         return self._numpy_params[dtype]
+
+    def _folded(self, weights: list[th.Tensor], biases: list[th.Tensor], i: int) -> tuple[th.Tensor, th.Tensor | None]:
+        """
+        :return: layer ``i``'s weight (H * K, in, out) with its bias as a last row where its input ends in a constant 1
+            (and a last column that keeps a hidden unit at 1 for the next layer), else the weight and the bias
+        """
+        carry = self.activation in _KEEP_ONE
+        if i > 0 and not carry:
+            return weights[i], biases[i]
+        weight = th.cat([weights[i], biases[i]], dim=1)  # (H * K, in + 1, out)
+        if carry and i < len(weights) - 1:
+            unit = th.zeros(weight.shape[0], weight.shape[1], 1, dtype=weight.dtype)
+            unit[:, -1] = 1.0  # the constant unit: 1 from the input's constant 1
+            weight = th.cat([weight, unit], dim=2)
+        return weight, None
 
     def invalidate_cache(self) -> None:
         """Forget the numpy copies of the weights; call it after changing the weights by hand."""
