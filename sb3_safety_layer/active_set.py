@@ -456,7 +456,9 @@ def solve_one(
     """
     if mode == "qp":
         closed = _closed_form_one(mu, offset, g, values, low.tolist(), high.tolist()) if g.size <= _SMALL_ROWS else None
-        return closed or _by_daqp_one(mu, offset, g, values, low, high, soft_weight)
+        if closed is not None:
+            return np.array(closed[0]), np.array(closed[1]), 1, False
+        return _by_daqp_one(mu, offset, g, values, low, high, soft_weight)
     action, rows, _, infeasible, _ = solve_needed(
         mu[None], offset[None], g[None], values[None], low, high, mode, soft_weight, True
     )
@@ -467,13 +469,16 @@ def solve_one(
 
 def _closed_form_one(
     mu: np.ndarray, offset: np.ndarray, g: np.ndarray, values: np.ndarray, low: list[float], high: list[float]
-) -> tuple[np.ndarray, np.ndarray, int, bool] | None:
-    """:return: :func:`one_row_sample`'s answer in :func:`solve_one`'s form, or None (not settled, or rows not finite)"""
+) -> tuple[list[float], list[float], int, bool] | None:
+    """
+    :return: :func:`one_row_sample`'s answer in :func:`solve_one`'s form (the action and the rows' values as Python
+        floats), or None (not settled, or rows not finite)
+    """
     vs = values.tolist()
     if not math.isfinite(sum(vs)):
         return None
     found = one_row_sample(mu.tolist(), offset.tolist(), g.tolist(), vs, low, high)
-    return None if found is None else (np.array(found[0]), np.array(found[2]), 1, False)
+    return None if found is None else (found[0], found[2], 1, False)
 
 
 def _by_daqp_one(
@@ -510,9 +515,7 @@ def solve_samples(
     soft_weight: float | None = None,
 ) -> tuple[np.ndarray, np.ndarray, list[int], list[bool]]:
     """
-    The correction of the samples ``todo`` of a batch, those that need one (the layer's VecEnv step, which has found
-    them): fewer than ``_ONE_BY_ONE`` one by one as :func:`solve_one` (the closed form of one active row, daqp for what
-    it leaves), more by :func:`solve_needed`. The points are those of :func:`solve_batch`.
+    :func:`correct_in_place` on copies: the correction of the samples ``todo`` of a batch, those that need one.
 
     :param mu: the proposed actions (B, d), finite, float64
     :param offset: ``c + h + margin`` of every row (B, R)
@@ -527,6 +530,43 @@ def solve_samples(
         rows and their infeasibility flags
     :raises ValueError: the rows of a sample are not finite
     """
+    action, after = mu.copy(), values.copy()
+    counts, flags = correct_in_place(mu, offset, g, after, todo, low, high, action, mode, soft_weight)
+    return action[todo], after[todo], counts, flags
+
+
+def correct_in_place(
+    mu: np.ndarray,
+    offset: np.ndarray,
+    g: np.ndarray,
+    values: np.ndarray,
+    todo: list[int],
+    low: np.ndarray,
+    high: np.ndarray,
+    executed: np.ndarray,
+    mode: str = "qp",
+    soft_weight: float | None = None,
+) -> tuple[list[int], list[bool]]:
+    """
+    The correction of the samples ``todo`` of a batch, those that need one (the layer's VecEnv step, which has found
+    them), written into the batch's arrays: fewer than ``_ONE_BY_ONE`` one by one as :func:`solve_one` (the closed
+    form of one active row on Python floats, daqp for what it leaves; each row written as it comes), more by
+    :func:`solve_needed`. The points are those of :func:`solve_batch`.
+
+    :param mu: the proposed actions (B, d), finite, float64
+    :param offset: ``c + h + margin`` of every row (B, R)
+    :param g: the rows' gradients (B, R, d)
+    :param values: ``offset + g mu`` (B, R); the rows of ``todo`` become the values at their corrected actions
+    :param todo: the samples to correct (from :func:`~sb3_safety_layer.projection.needs_correction`)
+    :param low: the lower bound of the box (d,)
+    :param high: the upper bound (d,)
+    :param executed: where the actions go (B, d): the rows of ``todo`` become their corrected actions, finite and
+        inside the box; the other rows are left as they are
+    :param mode: ``"qp"`` or ``"dalal"``
+    :param soft_weight: ``"qp"``: None, or the L1 weight of infeasible samples
+    :return: their numbers of active rows and their infeasibility flags
+    :raises ValueError: the rows of a sample are not finite
+    """
     if mode == "qp" and len(todo) < _ONE_BY_ONE and g[0].size <= _SMALL_ROWS:  # one by one, as solve_one
         lows, highs = low.tolist(), high.tolist()
         solved = [
@@ -537,14 +577,17 @@ def solve_samples(
     elif mode == "qp" and len(todo) < _CLOSED_MIN:  # a handful of large samples: daqp, one by one
         solved = [_by_daqp_one(mu[i], offset[i], g[i], values[i], low, high, soft_weight) for i in todo]
     else:
-        solved = []
-    if solved:
-        action, after, counts, flags = zip(*solved, strict=True)
-        return np.array(action), np.array(after), list(counts), list(flags)
-    index = np.array(todo)
-    sub = offset[index], g[index]
-    action, rows, _, infeasible, _ = solve_needed(mu[index], *sub, values[index], low, high, mode, soft_weight, True)
-    return action, sub[0] + (sub[1] @ action[:, :, None])[:, :, 0], rows.sum(axis=1).tolist(), infeasible.tolist()
+        index = np.array(todo)
+        sub = offset[index], g[index]
+        action, rows, _, infeasible, _ = solve_needed(mu[index], *sub, values[index], low, high, mode, soft_weight, True)
+        executed[index], values[index] = action, sub[0] + (sub[1] @ action[:, :, None])[:, :, 0]
+        return rows.sum(axis=1).tolist(), infeasible.tolist()
+    counts, flags = [], []
+    for i, (action_i, after_i, count, flag) in zip(todo, solved, strict=True):
+        executed[i], values[i] = action_i, after_i  # a row from a list: cheaper than an index array for a few
+        counts.append(count)
+        flags.append(flag)
+    return counts, flags
 
 
 def solve_batch(

@@ -22,7 +22,7 @@ import numpy as np
 from gymnasium import spaces
 from stable_baselines3.common.vec_env import VecEnv
 
-from sb3_safety_layer.active_set import solve_one, solve_samples
+from sb3_safety_layer.active_set import correct_in_place, solve_one
 from sb3_safety_layer.info_keys import (
     ACTION_EXECUTED,
     ACTION_PROPOSED,
@@ -90,9 +90,10 @@ class SafetyLayer:
     constraints ``c_i(s) + h_i(s) + g_i(s)ᵀ a <= -margin`` (Eq. (4)-(6) of Dalal et al. 2018), and the action box.
 
     A batch of envs is one array operation (:meth:`step_batch`): one model pass, one feasibility test, then only the
-    samples that need a correction go to :func:`~sb3_safety_layer.active_set.solve_samples` (a handful to daqp, more
-    to the closed form of one active row). One env's step (:meth:`correct_one`) answers the common case on the spot
-    and corrects with :func:`~sb3_safety_layer.active_set.solve_one` (that closed form on Python floats, else daqp).
+    samples that need a correction go to :func:`~sb3_safety_layer.active_set.correct_in_place` (a few one by one to the
+    closed form of one active row, daqp for what it leaves; more as one batch). One env's step (:meth:`correct_one`)
+    answers the common case on the spot and corrects with :func:`~sb3_safety_layer.active_set.solve_one` (that closed
+    form on Python floats, else daqp).
 
     >>> import numpy as np
     >>> from gymnasium import spaces
@@ -274,18 +275,18 @@ class SafetyLayer:
         """
         offset, g = self.linearised(obs, constraints)
         start = time.perf_counter()
-        values = offset + (g @ proposed[:, :, None])[:, :, 0]
+        values = (g @ proposed[:, :, None])[:, :, 0]
+        values += offset
         todo, executed = needs_correction(values, proposed, self._low, self._high), proposed.copy()
         counts: list[int] = []
         flags: list[bool] = []
-        if todo:
-            action, after, counts, flags = solve_samples(
-                proposed, offset, g, values, todo, self._low, self._high, self.mode, self.soft_weight
+        if todo:  # their rows of executed and values become the corrected actions and the values there
+            counts, flags = correct_in_place(
+                proposed, offset, g, values, todo, self._low, self._high, executed, self.mode, self.soft_weight
             )
-            index = np.array(todo)
-            executed[index], values[index] = action, after
+        values -= self.margin  # the prediction of every row
         k = self.model.num_constraints  # the next step's prediction: the first K outputs
-        predicted = values[:, :k] - self.margin[:k]
+        predicted = values if self.model.horizon == 1 else values[:, :k]
         return LayerStep(proposed, executed, predicted, todo, counts, flags, (time.perf_counter() - start) / len(proposed))
 
     def infos(self, step: LayerStep) -> list[dict[str, Any]]:

@@ -307,16 +307,31 @@ def needs_correction(values: np.ndarray, action: np.ndarray, low: np.ndarray, hi
     if low.ndim == high.ndim == 1 and len(values) == 1:  # one env's step
         return [] if feasible_sample(values[0], action[0].tolist(), low.tolist(), high.tolist()) else [0]
     if low.ndim == high.ndim == 1 and len(values) <= _SMALL:  # a few envs: on Python floats, cheaper than numpy
-        lows, highs = low.tolist(), high.tolist()
-        return [
-            i
-            for i, (vs, a) in enumerate(zip(values.tolist(), action.tolist(), strict=True))
-            if not (
-                max(vs, default=0.0) <= 0.0 and math.isfinite(sum(vs)) and all(map(le, lows, a)) and all(map(le, a, highs))
-            )
-        ]
+        return _needs_correction_few(values.tolist(), action, low.tolist(), high.tolist())
     safe = ((values <= 0.0) & (values > -np.inf)).all(axis=1) & (action >= low).all(axis=1) & (action <= high).all(axis=1)
     return np.flatnonzero(~safe).tolist()
+
+
+def _needs_correction_few(rows: list[list[float]], action: np.ndarray, low: list[float], high: list[float]) -> list[int]:
+    """
+    :func:`needs_correction` of a few samples on Python floats: the usual case (every value and component finite, as
+    their sum is, and every component inside the box's innermost bounds) by the values' maxima alone, else sample by
+    sample.
+
+    :param rows: the constraint values at the actions (B, K)
+    :param action: the actions (B, d)
+    :param low: the lower bound (d,)
+    :param high: the upper bound (d,)
+    :return: the indices of the samples that need a correction, ascending
+    """
+    flat = action.ravel().tolist()
+    if math.isfinite(sum(map(sum, rows)) + sum(flat)) and max(low) <= min(flat) and max(flat) <= min(high):
+        return [i for i, vs in enumerate(rows) if max(vs, default=0.0) > 0.0]
+    return [
+        i
+        for i, (vs, a) in enumerate(zip(rows, action.tolist(), strict=True))
+        if not (max(vs, default=0.0) <= 0.0 and math.isfinite(sum(vs)) and all(map(le, low, a)) and all(map(le, a, high)))
+    ]
 
 
 def feasible_sample(values: np.ndarray, action: list[float], low: list[float], high: list[float]) -> bool:
