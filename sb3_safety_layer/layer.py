@@ -164,7 +164,7 @@ class SafetyLayer:
             raise ValueError(f"expected an action of shape {expected}, got {proposed.shape}")
         if not all_finite(proposed):
             raise ValueError(f"the proposed action contains NaN or inf: {action}")
-        return proposed.reshape(math.prod(batch_shape), -1)
+        return proposed if self._flat and len(batch_shape) == 1 else proposed.reshape(math.prod(batch_shape), -1)
 
     def check_one(self, action: Any) -> np.ndarray:
         """

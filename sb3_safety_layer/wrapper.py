@@ -230,11 +230,13 @@ class SafetyLayerVecEnvWrapper(VecEnvWrapper):
         if self._step is None:
             raise RuntimeError("call step_async() before step_wait()")
         self.safety_layer.write_infos(self._step, infos)
-        reset_infos = self.venv.reset_infos
-        self._remember(
-            [reset_infos[i] if done else info for i, (done, info) in enumerate(zip(dones.tolist(), infos, strict=True))],
-            "info",
-        )
+        done = dones.tolist()
+        if True in done:  # an env reset: its current constraint values are those of its reset info
+            reset_infos = self.venv.reset_infos
+            infos_now = [reset_infos[i] if d else info for i, (d, info) in enumerate(zip(done, infos, strict=True))]
+            self._remember(infos_now, "info")
+        else:
+            self._remember(infos, "info")
         return obs, rewards, dones, infos
 
     def _remember(self, infos: list[dict[str, Any]], where: str) -> None:
