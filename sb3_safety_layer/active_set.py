@@ -248,7 +248,8 @@ def _held_at_bounds_sample(
     if excess <= 0.0 or free_norm <= _EPS:
         return None  # the box alone, or no component left to act: the solver's case
     lam = excess / free_norm
-    tol = _KKT_TOL * (1.0 + max(max(mu), -min(mu)))
+    ordered = sorted(mu)  # both extremes: cheaper than min() and max() on Python floats
+    tol = _KKT_TOL * (1.0 + max(ordered[-1], -ordered[0]))
     out = []
     for m, x, b, h, lo, hi in zip(mu, row, bound, held, low, high, strict=True):
         if h:  # its multiplier, (m - b - λ x) towards the bound it is held at, must be >= 0
@@ -276,7 +277,8 @@ def _meets_kkt(mu: list[float], offset: list[float], g: list[list[float]], after
     :param after: their values at the point (R,)
     :return: whether the point meets the rows to the tolerance
     """
-    size = max(max(mu), -min(mu))
+    ordered = sorted(mu)  # both extremes: cheaper than min() and max() on Python floats
+    size = max(ordered[-1], -ordered[0])
     least = _KKT_TOL * (1.0 + size)
     if all(value * _inv_norm(row) <= least for value, row in zip(after, g, strict=True) if value > 0.0):
         return True

@@ -325,8 +325,10 @@ def _needs_correction_few(rows: list[list[float]], action: np.ndarray, low: list
     :return: the indices of the samples that need a correction, ascending
     """
     flat = action.ravel().tolist()
-    if math.isfinite(sum(map(sum, rows)) + sum(flat)) and max(low) <= min(flat) and max(flat) <= min(high):
-        return [i for i, vs in enumerate(rows) if max(vs, default=0.0) > 0.0]
+    if math.isfinite(sum(map(sum, rows)) + sum(flat)):
+        ordered = sorted(flat)  # both extremes: cheaper than min() and max() on Python floats
+        if max(low) <= ordered[0] and ordered[-1] <= min(high):
+            return [i for i, vs in enumerate(rows) if max(vs) > 0.0] if rows and rows[0] else []
     return [
         i
         for i, (vs, a) in enumerate(zip(rows, action.tolist(), strict=True))
@@ -344,7 +346,7 @@ def feasible_sample(values: np.ndarray, action: list[float], low: list[float], h
     """
     if values.size <= _SMALL:
         vs = values.tolist()
-        top, finite = max(vs, default=0.0), math.isfinite(sum(vs))  # the sum catches NaN and -inf
+        top, finite = (max(vs) if vs else 0.0), math.isfinite(sum(vs))  # the sum catches NaN and -inf
     else:
         top, finite = float(values.max()), bool(values.min() > -np.inf)  # numpy's max propagates NaN
     return top <= 0.0 and finite and all(map(le, low, action)) and all(map(le, action, high))
@@ -685,8 +687,8 @@ def _row_extremes(c: np.ndarray, g: np.ndarray) -> tuple[float, float, float]:
     """
     sq_norm = _vecdot(g, g)
     if len(c) <= _LIST_ROWS:
-        sq_norms, cs = sq_norm.tolist(), c.tolist()
-        return min(sq_norms), max(sq_norms), max(max(cs), -min(cs))
+        sq_norms, cs = sorted(sq_norm.tolist()), sorted(c.tolist())  # both extremes: cheaper than min() and max()
+        return sq_norms[0], sq_norms[-1], max(cs[-1], -cs[0])
     return float(sq_norm.min()), float(sq_norm.max()), float(np.abs(c).max())
 
 
@@ -727,8 +729,8 @@ def _correct_sample(
     least, most, c_max = _row_extremes(c, g)
     if least > eps:
         # tol · s with a lower bound of s (see qp_correction): max_i |c_i| / ‖g_i‖ >= ‖c‖_∞ / max_i ‖g_i‖
-        mus = mu.tolist()
-        scale = 1.0 + max(max(mus), -min(mus), c_max / math.sqrt(most))
+        mus = sorted(mu.tolist())
+        scale = 1.0 + max(mus[-1], -mus[0], c_max / math.sqrt(most))
         solved = _nearest(mu, g, -c, low, high, tol * scale)
         if solved is not None:
             return solved[0], _nonnegative(solved[1]), False
