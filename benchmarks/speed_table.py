@@ -3,7 +3,9 @@ The speed table of issue 24, every row measured in one run, with the date and th
 
 - PPO on Ball-3D, 8 envs, the batched wrapper: training throughput over plain PPO's;
 - the batched wrapper's overhead per env step, 8 and 64 envs: wrapped minus plain ``make_vec_env("Ball3D-v0", n)``
-  step time, uniform random actions (the ball reaches the faces, so many steps are corrected);
+  step time, uniform random actions (the ball reaches the faces, so many steps are corrected); beside each, its floor:
+  the same wrapper doing only the work no step can skip (the input checks, the model pass, the rows' values at the
+  proposed actions in one product, the infos), with no feasibility test and no correction;
 - one Ball-3D env: the wrapped step over the bare one;
 - a correcting ``qp_correction`` over a bare ``daqp.solve`` of the same problem (medians, call by call; the worst of
   the problems of ``benchmarks/projection.py``);
@@ -42,6 +44,7 @@ from threadpoolctl import threadpool_limits
 from sb3_safety_layer import SafetyLayerVecEnvWrapper, SafetyLayerWrapper, SafetySignalModel, pretrain_safety_model
 from sb3_safety_layer.envs import ENV_IDS
 from sb3_safety_layer.info_keys import SAFETY_INTERVENED
+from sb3_safety_layer.layer import LayerStep, SafetyLayer
 from sb3_safety_layer.policies import paper_ddpg_kwargs
 from sb3_safety_layer.pretraining import pretrain_settings
 from sb3_safety_layer.projection import qp_correction
@@ -60,7 +63,7 @@ class Row(NamedTuple):
     shown: str  # the value as printed
     target: str
     today: str  # the figure of 2026-12-16/17 in the issue
-    passed: bool
+    passed: bool | None  # None: a measurement without a goal
 
 
 class Settings(NamedTuple):
@@ -115,12 +118,33 @@ def single_env_us(model: SafetySignalModel | None, steps: int) -> Callable[[], f
     return run
 
 
-def vec_env_us(n_envs: int, model: SafetySignalModel | None, steps: int) -> Callable[[], float]:
-    """:return: a call that times ``steps`` random-action steps of ``make_vec_env("Ball3D-v0", n_envs)``, µs per env step"""
+class FloorLayer(SafetyLayer):
+    """
+    The batched step's floor: what the layer cannot skip at any step (the model pass and the rows' values at the
+    proposed actions, one product, for the prediction the infos report), without the feasibility test or a correction;
+    every action is executed as proposed.
+    """
+
+    def step_batch(self, obs: np.ndarray, constraints: np.ndarray, proposed: np.ndarray) -> LayerStep:
+        offset, g = self.linearised(obs, constraints)
+        values = (g @ proposed[:, :, None])[:, :, 0]
+        values += offset
+        values -= self.margin
+        return LayerStep(proposed, proposed.copy(), values[:, : self.model.num_constraints], [], [], [], 0.0)
+
+
+def vec_env_us(n_envs: int, model: SafetySignalModel | None, steps: int, floor: bool = False) -> Callable[[], float]:
+    """
+    :return: a call that times ``steps`` random-action steps of ``make_vec_env("Ball3D-v0", n_envs)``, µs per env step:
+        plain, wrapped, or wrapped with the :class:`FloorLayer` (``floor``)
+    """
 
     def run() -> float:
         venv: VecEnv = make_vec_env("Ball3D-v0", n_envs=n_envs, seed=0)
-        venv = venv if model is None else SafetyLayerVecEnvWrapper(venv, model)
+        if model is not None:
+            venv = layered = SafetyLayerVecEnvWrapper(venv, model)
+            if floor:
+                layered.safety_layer = FloorLayer(model, layered.safety_layer.action_space)
         venv.reset()
         actions = np.random.default_rng(0).uniform(-1, 1, (steps, n_envs, 3)).astype(np.float32)
         start = time.process_time()
@@ -161,7 +185,12 @@ def step_rows(model: SafetySignalModel, s: Settings) -> list[Row]:
     rows = [Row("single-env Ball-3D wrapped step vs bare", ratio, shown, "<= 5x", "7.7x", ratio <= 5.0)]
     for n_envs, target, today in ((8, 10.0, "33.0 µs"), (64, 5.0, "22.2 µs")):
         steps = max(s.vec_steps * 8 // n_envs, 10)
-        vec = best_of({"plain": vec_env_us(n_envs, None, steps), "layer": vec_env_us(n_envs, model, steps)}, s.repeats)
+        calls = {
+            "plain": vec_env_us(n_envs, None, steps),
+            "layer": vec_env_us(n_envs, model, steps),
+            "floor": vec_env_us(n_envs, model, steps, floor=True),
+        }
+        vec = best_of(calls, s.repeats)
         extra, share, floor = (
             vec["layer"] - vec["plain"],
             corrected_share(n_envs, model, steps),
@@ -171,6 +200,9 @@ def step_rows(model: SafetySignalModel, s: Settings) -> list[Row]:
         rows.append(
             Row(f"batched overhead per env-step, x{n_envs} envs", extra, shown, f"<= {target:g} µs", today, extra <= target)
         )
+        least = vec["floor"] - vec["plain"]
+        shown = f"+{least:.1f} µs (checks, model pass, one product, infos; no test, no correction)"
+        rows.append(Row(f"  its floor, x{n_envs} envs", least, shown, "-", "-", None))
     return rows
 
 
@@ -429,7 +461,8 @@ def main() -> None:
         ]
     print(f"{'':<58} {'measured':<72} {'goal':<10} {'2026-12-17':<11}")
     for row in rows:
-        print(f"{row.name:<58} {row.shown:<72} {row.target:<10} {row.today:<11} {'ok' if row.passed else 'MISSED'}")
+        verdict = "" if row.passed is None else "ok" if row.passed else "MISSED"
+        print(f"{row.name:<58} {row.shown:<72} {row.target:<10} {row.today:<11} {verdict}")
     print("correcting solves: qp_correction / bare daqp.solve; floor: the least Python from (mu, c, g, box) to daqp's answer")
     print(*solver_lines, sep="\n")
     if import_lines:
