@@ -22,7 +22,7 @@ import numpy as np
 from gymnasium import spaces
 from stable_baselines3.common.vec_env import VecEnv
 
-from sb3_safety_layer.active_set import solve_one, solve_samples
+from sb3_safety_layer.active_set import correct_in_place, solve_one
 from sb3_safety_layer.info_keys import (
     ACTION_EXECUTED,
     ACTION_PROPOSED,
@@ -37,6 +37,7 @@ from sb3_safety_layer.model import SafetySignalModel
 from sb3_safety_layer.projection import all_finite, feasible_sample, needs_correction
 
 MODES = ("qp", "dalal")
+_FLOAT64 = np.dtype(np.float64)
 
 
 def check_margin(margin: float | Sequence[float], model: SafetySignalModel) -> np.ndarray:
@@ -89,9 +90,10 @@ class SafetyLayer:
     constraints ``c_i(s) + h_i(s) + g_i(s)ᵀ a <= -margin`` (Eq. (4)-(6) of Dalal et al. 2018), and the action box.
 
     A batch of envs is one array operation (:meth:`step_batch`): one model pass, one feasibility test, then only the
-    samples that need a correction go to :func:`~sb3_safety_layer.active_set.solve_samples` (a handful to daqp, more
-    to the closed form of one active row). One env's step (:meth:`correct_one`) answers the common case on the spot
-    and corrects with :func:`~sb3_safety_layer.active_set.solve_one` (that closed form on Python floats, else daqp).
+    samples that need a correction go to :func:`~sb3_safety_layer.active_set.correct_in_place` (a few one by one to the
+    closed form of one active row, daqp for what it leaves; more as one batch). One env's step (:meth:`correct_one`)
+    answers the common case on the spot and corrects with :func:`~sb3_safety_layer.active_set.solve_one` (that closed
+    form on Python floats, else daqp).
 
     >>> import numpy as np
     >>> from gymnasium import spaces
@@ -162,7 +164,7 @@ class SafetyLayer:
             raise ValueError(f"expected an action of shape {expected}, got {proposed.shape}")
         if not all_finite(proposed):
             raise ValueError(f"the proposed action contains NaN or inf: {action}")
-        return proposed.reshape(math.prod(batch_shape), -1)
+        return proposed if self._flat and len(batch_shape) == 1 else proposed.reshape(math.prod(batch_shape), -1)
 
     def check_one(self, action: Any) -> np.ndarray:
         """
@@ -273,18 +275,18 @@ class SafetyLayer:
         """
         offset, g = self.linearised(obs, constraints)
         start = time.perf_counter()
-        values = offset + (g @ proposed[:, :, None])[:, :, 0]
+        values = (g @ proposed[:, :, None])[:, :, 0]
+        values += offset
         todo, executed = needs_correction(values, proposed, self._low, self._high), proposed.copy()
         counts: list[int] = []
         flags: list[bool] = []
-        if todo:
-            action, after, counts, flags = solve_samples(
-                proposed, offset, g, values, todo, self._low, self._high, self.mode, self.soft_weight
+        if todo:  # their rows of executed and values become the corrected actions and the values there
+            counts, flags = correct_in_place(
+                proposed, offset, g, values, todo, self._low, self._high, executed, self.mode, self.soft_weight
             )
-            index = np.array(todo)
-            executed[index], values[index] = action, after
+        values -= self.margin  # the prediction of every row
         k = self.model.num_constraints  # the next step's prediction: the first K outputs
-        predicted = values[:, :k] - self.margin[:k]
+        predicted = values if self.model.horizon == 1 else values[:, :k]
         return LayerStep(proposed, executed, predicted, todo, counts, flags, (time.perf_counter() - start) / len(proposed))
 
     def infos(self, step: LayerStep) -> list[dict[str, Any]]:
@@ -327,7 +329,7 @@ class SafetyLayer:
         :return: the rows ``offset + g a <= 0`` of each sample, one model pass for the batch: offsets
             ``c + h + margin`` (B, H * K) and gradients ``g`` (B, H * K, d)
         """
-        g, h = self.model.predict_rows(np.asarray(obs, dtype=np.float64))
+        g, h = self.model.predict_rows(obs, _FLOAT64)
         offset = self.model.tile(constraints) + self.margin
         if h is not None:
             offset += h

@@ -307,16 +307,33 @@ def needs_correction(values: np.ndarray, action: np.ndarray, low: np.ndarray, hi
     if low.ndim == high.ndim == 1 and len(values) == 1:  # one env's step
         return [] if feasible_sample(values[0], action[0].tolist(), low.tolist(), high.tolist()) else [0]
     if low.ndim == high.ndim == 1 and len(values) <= _SMALL:  # a few envs: on Python floats, cheaper than numpy
-        lows, highs = low.tolist(), high.tolist()
-        return [
-            i
-            for i, (vs, a) in enumerate(zip(values.tolist(), action.tolist(), strict=True))
-            if not (
-                max(vs, default=0.0) <= 0.0 and math.isfinite(sum(vs)) and all(map(le, lows, a)) and all(map(le, a, highs))
-            )
-        ]
+        return _needs_correction_few(values.tolist(), action, low.tolist(), high.tolist())
     safe = ((values <= 0.0) & (values > -np.inf)).all(axis=1) & (action >= low).all(axis=1) & (action <= high).all(axis=1)
     return np.flatnonzero(~safe).tolist()
+
+
+def _needs_correction_few(rows: list[list[float]], action: np.ndarray, low: list[float], high: list[float]) -> list[int]:
+    """
+    :func:`needs_correction` of a few samples on Python floats: the usual case (every value and component finite, as
+    their sum is, and every component inside the box's innermost bounds) by the values' maxima alone, else sample by
+    sample.
+
+    :param rows: the constraint values at the actions (B, K)
+    :param action: the actions (B, d)
+    :param low: the lower bound (d,)
+    :param high: the upper bound (d,)
+    :return: the indices of the samples that need a correction, ascending
+    """
+    flat = action.ravel().tolist()
+    if math.isfinite(sum(map(sum, rows)) + sum(flat)):
+        ordered = sorted(flat)  # both extremes: cheaper than min() and max() on Python floats
+        if max(low) <= ordered[0] and ordered[-1] <= min(high):
+            return [i for i, vs in enumerate(rows) if max(vs) > 0.0] if rows and rows[0] else []
+    return [
+        i
+        for i, (vs, a) in enumerate(zip(rows, action.tolist(), strict=True))
+        if not (max(vs, default=0.0) <= 0.0 and math.isfinite(sum(vs)) and all(map(le, low, a)) and all(map(le, a, high)))
+    ]
 
 
 def feasible_sample(values: np.ndarray, action: list[float], low: list[float], high: list[float]) -> bool:
@@ -329,7 +346,7 @@ def feasible_sample(values: np.ndarray, action: list[float], low: list[float], h
     """
     if values.size <= _SMALL:
         vs = values.tolist()
-        top, finite = max(vs, default=0.0), math.isfinite(sum(vs))  # the sum catches NaN and -inf
+        top, finite = (max(vs) if vs else 0.0), math.isfinite(sum(vs))  # the sum catches NaN and -inf
     else:
         top, finite = float(values.max()), bool(values.min() > -np.inf)  # numpy's max propagates NaN
     return top <= 0.0 and finite and all(map(le, low, action)) and all(map(le, action, high))
@@ -670,8 +687,8 @@ def _row_extremes(c: np.ndarray, g: np.ndarray) -> tuple[float, float, float]:
     """
     sq_norm = _vecdot(g, g)
     if len(c) <= _LIST_ROWS:
-        sq_norms, cs = sq_norm.tolist(), c.tolist()
-        return min(sq_norms), max(sq_norms), max(max(cs), -min(cs))
+        sq_norms, cs = sorted(sq_norm.tolist()), sorted(c.tolist())  # both extremes: cheaper than min() and max()
+        return sq_norms[0], sq_norms[-1], max(cs[-1], -cs[0])
     return float(sq_norm.min()), float(sq_norm.max()), float(np.abs(c).max())
 
 
@@ -712,8 +729,8 @@ def _correct_sample(
     least, most, c_max = _row_extremes(c, g)
     if least > eps:
         # tol · s with a lower bound of s (see qp_correction): max_i |c_i| / ‖g_i‖ >= ‖c‖_∞ / max_i ‖g_i‖
-        mus = mu.tolist()
-        scale = 1.0 + max(max(mus), -min(mus), c_max / math.sqrt(most))
+        mus = sorted(mu.tolist())
+        scale = 1.0 + max(mus[-1], -mus[0], c_max / math.sqrt(most))
         solved = _nearest(mu, g, -c, low, high, tol * scale)
         if solved is not None:
             return solved[0], _nonnegative(solved[1]), False
