@@ -15,7 +15,7 @@ import sb3_safety_layer.envs as envs  # noqa: F401  (registers the envs; a missi
 from sb3_safety_layer.version import __version__
 
 if TYPE_CHECKING:
-    from sb3_safety_layer.buffers import ExecutedActionCallback, ExecutedActionReplayBuffer
+    from sb3_safety_layer.buffers import ExecutedActionCallback, ExecutedActionNStepReplayBuffer, ExecutedActionReplayBuffer
     from sb3_safety_layer.callbacks import (
         EvaluationEpisodeCallback,
         SafeEvalCallback,
@@ -44,6 +44,7 @@ if TYPE_CHECKING:
 #: public name -> the module of this package that defines it
 _MODULES = {
     "ExecutedActionCallback": "buffers",
+    "ExecutedActionNStepReplayBuffer": "buffers",
     "ExecutedActionReplayBuffer": "buffers",
     "EvaluationEpisodeCallback": "callbacks",
     "SafeEvalCallback": "callbacks",
@@ -98,6 +99,7 @@ __all__ = [
     "CorrectionPenaltyWrapper",
     "EvaluationEpisodeCallback",
     "ExecutedActionCallback",
+    "ExecutedActionNStepReplayBuffer",
     "ExecutedActionReplayBuffer",
     "LastLayerCallback",
     "OrnsteinUhlenbeckNoise",
