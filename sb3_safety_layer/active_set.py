@@ -31,7 +31,7 @@ _EPS = EPS
 # many of those it leaves (below, their numpy calls cost more than daqp's solves: docs/safety_layer.md, "The runtime
 # layer").
 _CLOSED_MIN, _SEARCH_MIN = 3, 8
-# The layer's own steps (solve_one, solve_samples below _ONE_BY_ONE): a sample with at most this many entries in g
+# The layer's own steps (solve_one, correct_in_place below _ONE_BY_ONE): a sample with at most this many entries in g
 # takes the closed form on Python floats first (:func:`one_row_sample`, cheaper than daqp's call there).
 _SMALL_ROWS = 48
 # Below this many samples, the layer's VecEnv step takes that closed form one sample at a time (fewer numpy calls than
@@ -503,38 +503,6 @@ def _by_daqp_one(
     after = g @ action
     after += offset
     return action, after, sum(m > 0.0 for m in multipliers.tolist()), bool(infeasible)
-
-
-def solve_samples(
-    mu: np.ndarray,
-    offset: np.ndarray,
-    g: np.ndarray,
-    values: np.ndarray,
-    todo: list[int],
-    low: np.ndarray,
-    high: np.ndarray,
-    mode: str = "qp",
-    soft_weight: float | None = None,
-) -> tuple[np.ndarray, np.ndarray, list[int], list[bool]]:
-    """
-    :func:`correct_in_place` on copies: the correction of the samples ``todo`` of a batch, those that need one.
-
-    :param mu: the proposed actions (B, d), finite, float64
-    :param offset: ``c + h + margin`` of every row (B, R)
-    :param g: the rows' gradients (B, R, d)
-    :param values: ``offset + g mu`` (B, R)
-    :param todo: the samples to correct (from :func:`~sb3_safety_layer.projection.needs_correction`)
-    :param low: the lower bound of the box (d,)
-    :param high: the upper bound (d,)
-    :param mode: ``"qp"`` or ``"dalal"``
-    :param soft_weight: ``"qp"``: None, or the L1 weight of infeasible samples
-    :return: their actions (n, d), finite and inside the box, the rows' values there (n, R), their numbers of active
-        rows and their infeasibility flags
-    :raises ValueError: the rows of a sample are not finite
-    """
-    action, after = mu.copy(), values.copy()
-    counts, flags = correct_in_place(mu, offset, g, after, todo, low, high, action, mode, soft_weight)
-    return action[todo], after[todo], counts, flags
 
 
 def correct_in_place(

@@ -113,6 +113,33 @@ def needs_constraint_observation(learning: str, actor_penalty: float) -> bool:
     return learning == "last_layer" or actor_penalty > 0
 
 
+def _target_kwargs(critic_kwargs: dict[str, Any], learning: str, gamma: float) -> dict[str, Any]:
+    """
+    :param critic_kwargs: the critic's options; ``n_steps`` and ``tau`` are taken out of it
+    :param learning: one of :data:`LEARNING`
+    :param gamma: the algorithm's discount
+    :return: the algorithm's keyword arguments for the critic's target: its tau, and the replay buffer (the executed
+        action under the layer) or SB3's ``n_steps``
+    """
+    n_steps = critic_kwargs.pop("n_steps", 1)
+    if not isinstance(n_steps, int) or isinstance(n_steps, bool) or n_steps < 1:
+        raise ValueError(f"n_steps must be an int of at least 1, got {n_steps!r}")
+    kwargs: dict[str, Any] = {}
+    if "tau" in critic_kwargs:
+        tau = critic_kwargs.pop("tau")
+        if not isinstance(tau, float | int) or not 0.0 < tau <= 1.0:
+            raise ValueError(f"tau must be a number in (0, 1], got {tau!r}")
+        kwargs["tau"] = float(tau)
+    if learning == "proposed":
+        return kwargs | ({"n_steps": n_steps} if n_steps > 1 else {})
+    if n_steps == 1:
+        return kwargs | {"replay_buffer_class": ExecutedActionReplayBuffer}
+    return kwargs | {
+        "replay_buffer_class": ExecutedActionNStepReplayBuffer,
+        "replay_buffer_kwargs": {"n_steps": n_steps, "gamma": gamma},
+    }
+
+
 def algo_kwargs(
     algo: str,
     action_dim: int,
@@ -142,20 +169,7 @@ def algo_kwargs(
     if algo == "td3":
         kwargs["policy_kwargs"] = {"n_critics": 2}
     critic_kwargs = dict(critic_kwargs or {})
-    n_steps = critic_kwargs.pop("n_steps", 1)
-    if not isinstance(n_steps, int) or isinstance(n_steps, bool) or n_steps < 1:
-        raise ValueError(f"n_steps must be an int of at least 1, got {n_steps!r}")
-    if "tau" in critic_kwargs:
-        tau = critic_kwargs.pop("tau")
-        if not isinstance(tau, float | int) or not 0.0 < tau <= 1.0:
-            raise ValueError(f"tau must be a number in (0, 1], got {tau!r}")
-        kwargs["tau"] = float(tau)
-    if learning != "proposed":
-        kwargs["replay_buffer_class"] = ExecutedActionReplayBuffer if n_steps == 1 else ExecutedActionNStepReplayBuffer
-        if n_steps > 1:
-            kwargs["replay_buffer_kwargs"] = {"n_steps": n_steps, "gamma": kwargs.get("gamma", 0.99)}
-    elif n_steps > 1:
-        kwargs["n_steps"] = n_steps
+    kwargs.update(_target_kwargs(critic_kwargs, learning, kwargs.get("gamma", 0.99)))
     if needs_constraint_observation(learning, actor_penalty):
         kwargs["policy"] = SafeSACPolicy if algo == "sac" else SafePaperDDPGPolicy
         kwargs["policy_kwargs"] = dict(

@@ -7,7 +7,7 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
 from sb3_safety_layer import projection
-from sb3_safety_layer.active_set import one_row, one_row_sample, solve_batch, solve_one, solve_samples
+from sb3_safety_layer.active_set import correct_in_place, one_row, one_row_sample, solve_batch, solve_one
 from sb3_safety_layer.projection import needs_correction, qp_correction
 
 PROPERTY = settings(derandomize=True, max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -171,17 +171,21 @@ def test_the_closed_form_of_one_sample_is_exact(batch: dict[str, np.ndarray]):
 @PROPERTY
 @given(batches(), st.sampled_from([None, 1.0]))
 def test_one_sample_and_the_needed_samples_give_daqps_points(batch: dict[str, np.ndarray], soft_weight: float | None):
-    """solve_one (the single-env step) and solve_samples (the VecEnv step) return qp_correction's points."""
+    """solve_one (the single-env step) and correct_in_place (the VecEnv step) return qp_correction's points."""
     mu, offset, g, low, high = batch["mu"], batch["offset"], batch["g"], batch["low"], batch["high"]
     values = offset + (g @ mu[:, :, None])[:, :, 0]
     todo = needs_correction(values, mu, low, high)
     if not todo:
         return
-    actions, after, counts, flags = solve_samples(mu, offset, g, values, todo, low, high, soft_weight=soft_weight)
+    actions, after = mu.copy(), values.copy()
+    counts, flags = correct_in_place(mu, offset, g, after, todo, low, high, actions, soft_weight=soft_weight)
+    others = [i for i in range(len(mu)) if i not in todo]  # the samples that needed nothing are left as they were
+    np.testing.assert_array_equal(actions[others], mu[others])
+    np.testing.assert_array_equal(after[others], values[others])
     for j, i in enumerate(todo):
         reference = qp_correction(mu[i], offset[i], g[i], low, high, soft_weight=soft_weight)
         one, one_after, count, flag = solve_one(mu[i], offset[i], g[i], values[i], low, high, soft_weight=soft_weight)
-        for action, values_after in ((actions[j], after[j]), (one, one_after)):
+        for action, values_after in ((actions[i], after[i]), (one, one_after)):
             np.testing.assert_allclose(action, reference.action, atol=1e-7)
             np.testing.assert_allclose(values_after, offset[i] + g[i] @ action, atol=1e-12)
             assert np.all(action >= low) and np.all(action <= high)
