@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 from collections.abc import Sequence
 from dataclasses import dataclass
+from itertools import pairwise
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -37,6 +38,7 @@ class RunRecord:
     episodes: list[np.ndarray]
     intervened: list[np.ndarray]
     corrections: list[np.ndarray] | None = None
+    folder: Path | None = None  # where it was read from
 
     @property
     def steps(self) -> list[np.ndarray]:
@@ -88,6 +90,7 @@ def read_run(folder: str | Path) -> RunRecord:
         episodes,
         intervened,
         corrections,
+        folder,
     )
 
 
@@ -419,6 +422,55 @@ def plot_ball(runs: list[RunRecord], env_id: str) -> Figure:
     return figure
 
 
+def probe_agent(folder: str | Path, episodes: int = 5, coordinate: int = 1) -> str:
+    """
+    What a finished DDPG or TD3 run's final agent does on the states of its last training episodes: how saturated its
+    actor is, how its critic values those states and how hard it pulls on the action (the checks of
+    ``docs/RESULTS.md``: a saturated actor with a critic flat in the action cannot turn).
+
+    :param folder: a run's folder that kept its agent (``model.zip``: a local run, not committed)
+    :param episodes: the last episodes whose states are probed
+    :param coordinate: the observation index along which Q is reported (Spaceship: 1, the height)
+    :return: a line of the probe: the median pre-tanh action and tanh' per action, the median Q and ∂Q/∂a, and
+        the mean Q on the quartiles of ``coordinate``
+    """
+    import torch as th
+    from stable_baselines3 import TD3  # DDPG is a TD3
+
+    folder = Path(folder)
+    agent = TD3.load(folder / "model.zip", device="cpu")
+    with np.load(folder / "trajectories.npz") as data:
+        steps = int(data["episode_lengths"][-episodes:].sum())
+        obs = th.as_tensor(data["observations"][-steps:], dtype=th.float32)
+    actor = agent.actor
+    with th.no_grad():
+        pre = actor.mu[:-1](actor.extract_features(obs, actor.features_extractor)).numpy()
+    action = actor(obs).detach().requires_grad_(True)
+    q = agent.critic(obs, action)[0]
+    q.sum().backward()
+    q_values, height = q.detach().numpy()[:, 0], obs[:, coordinate].numpy()
+    edges = np.quantile(height, [0.0, 0.25, 0.5, 0.75, 1.0])
+    quartiles = [f"[{lo:.3g}, {hi:.3g}]: {q_values[(height >= lo) & (height <= hi)].mean():.3g}" for lo, hi in pairwise(edges)]
+    return (
+        f"pre-tanh median ({_numbers(np.median(pre, axis=0))}), "
+        f"tanh' median ({_numbers(np.median(1 - np.tanh(pre) ** 2, axis=0))}); "
+        f"Q median {np.median(q_values):.3g}, dQ/da median ({_numbers(np.median(action.grad.numpy(), axis=0))}); "  # type: ignore[union-attr]
+        f"mean Q on the quartiles of observation {coordinate} {', '.join(quartiles)}"
+    )
+
+
+def _numbers(values: np.ndarray) -> str:
+    return ", ".join(f"{value:.3g}" for value in values)
+
+
+def probe_report(runs: list[RunRecord]) -> str:
+    """:return: a table of :func:`probe_agent` on the DDPG and TD3 runs that kept their agent"""
+    kept = [r for r in runs if r.folder and (r.folder / "model.zip").is_file() and r.settings["algo"] in ("ddpg", "td3")]
+    lines = ["The final agents on their last 5 training episodes' states:", "", "| method | seed | probe |", "|---|---|---|"]
+    lines += [f"| {run.method} | {run.seed} | {probe_agent(run.folder)} |" for run in kept]  # type: ignore[arg-type]
+    return "\n".join(lines) if kept else "No run kept its agent (model.zip) to probe."
+
+
 def analyze(
     out: str | Path,
     early: int = 10,
@@ -426,6 +478,7 @@ def analyze(
     other_targets: dict[str, tuple[float, float]] | None = None,
     also: Sequence[str | Path] = (),
     methods: Sequence[str] | None = None,
+    probe: bool = False,
 ) -> str:
     """
     Write ``analysis.md`` and figures into ``out``: for a Spaceship env :func:`spaceship_report`,
@@ -438,6 +491,7 @@ def analyze(
     :param other_targets: name -> another target position, to count the paths that would have reached it (Spaceship)
     :param also: more output folders of ``reproduce`` whose runs join those of ``out`` (the same env)
     :param methods: only the runs of these methods, or None for all
+    :param probe: also :func:`probe_agent` each DDPG or TD3 run that kept its ``model.zip``
     :return: the report
     """
     runs = [run for folder in (out, *also) for run in read_runs(folder) if methods is None or run.method in methods]
@@ -457,5 +511,7 @@ def analyze(
         save_figure(lambda: plot_heights(runs, env_id), Path(out) / "heights.png", dpi=90)
     else:
         raise ValueError(f"the analysis is for the Spaceship and Ball envs, got {env_id}")
+    if probe:
+        report += "\n\n" + probe_report(runs)
     (Path(out) / "analysis.md").write_text(report + "\n")
     return report

@@ -331,7 +331,7 @@ def analyze(args: argparse.Namespace) -> int:
 
     targets = {f"other target {i + 1}": _point(text) for i, text in enumerate(args.other_target or [])}
     methods = None if args.methods is None else args.methods.split(",")
-    print(analyze_runs(args.out, args.early, args.late, targets, args.also or (), methods))
+    print(analyze_runs(args.out, args.early, args.late, targets, args.also or (), methods, args.probe))
     print(f"report: {Path(args.out) / 'analysis.md'}, figures beside it (positions.png and heights.png, or ball.png)")
     return 0
 
@@ -394,6 +394,9 @@ def _analyze_flags(sub: argparse.ArgumentParser) -> None:
         "--also", action="append", metavar="FOLDER", help="another output folder of reproduce whose runs join (repeatable)"
     )
     sub.add_argument("--methods", help="comma-separated: only the runs of these methods (default: all)")
+    sub.add_argument(
+        "--probe", action="store_true", help="also probe the final agents that their run folders kept (model.zip)"
+    )
     sub.set_defaults(run=analyze)
 
 

@@ -9,6 +9,7 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 import pytest
+import torch as th
 from stable_baselines3 import DDPG
 
 import sb3_safety_layer.experiments as experiments
@@ -206,6 +207,23 @@ def test_analyze_joins_the_chosen_methods_of_other_folders(tmp_path: Path):
     assert (tmp_path / "screen" / "heights.png").stat().st_size > 10_000 and not (tmp_path / "grid" / "heights.png").exists()
     with pytest.raises(ValueError, match="no finished run of the methods"):
         analyze(tmp_path / "screen", methods=["default"])
+
+
+def test_the_probe_tells_a_saturated_actor_and_its_critic(tmp_path: Path):
+    down = np.column_stack([np.full(10, 0.5), np.linspace(0.0, -3.0, 10)])
+    _fake_run(tmp_path, "saturated", 0, [0.0], [down], corrected=0)
+    _fake_run(tmp_path, "no_agent", 0, [0.0], [down], corrected=0)
+    agent = DDPG("MlpPolicy", gym.make("SpaceshipCorridor-v0"), seed=0, device="cpu")
+    with th.no_grad():
+        agent.actor.mu[-2].bias[1] = -8.0  # full thrust down: tanh' ~ 4 tanh'(8) ~ 5e-7
+    agent.save(tmp_path / "saturated" / "seed_0" / "model.zip")
+    report = analyze(tmp_path, probe=True)
+    line = next(row for row in report.splitlines() if row.startswith("| saturated | 0 | pre-tanh"))
+    pre_y = float(line.split("pre-tanh median (")[1].split(")")[0].split(", ")[1])
+    tanh_y = float(line.split("tanh' median (")[1].split(")")[0].split(", ")[1])
+    assert pre_y < -7 and tanh_y < 1e-5
+    assert "| no_agent |" not in report.split("The final agents")[1]  # no model.zip, no probe
+    assert "pre-tanh" not in analyze(tmp_path)  # only when asked
 
 
 def test_the_executed_action_method_stores_the_layers_action(tmp_path: Path, monkeypatch: pytest.MonkeyPatch):
