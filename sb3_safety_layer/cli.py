@@ -160,6 +160,8 @@ def train(args: argparse.Namespace) -> int:
         print(f"\ntraining {label} on {args.env} for {args.timesteps} steps")
         start = time.perf_counter()
         learning = dict(learning=args.learning, actor_penalty=args.actor_penalty) if model is not None else {}
+        if args.n_steps is not None:
+            learning["critic_kwargs"] = {"n_steps": args.n_steps}
         summary = train_agent(
             args.env,
             args.algo,
@@ -249,7 +251,7 @@ def _pretrain_command_flags(sub: argparse.ArgumentParser) -> None:
 
 def _train_flags(sub: argparse.ArgumentParser) -> None:
     from sb3_safety_layer.layer import MODES
-    from sb3_safety_layer.training import ALGOS, DEFAULT_ACTOR_PENALTY, DEFAULT_LEARNING, LEARNING
+    from sb3_safety_layer.training import ALGOS, DEFAULT_ACTOR_PENALTY, DEFAULT_LEARNING, DEFAULT_N_STEPS, LEARNING
 
     sub.add_argument("--env", default="Ball1D-v0", help="env id")
     sub.add_argument("--algo", default="ddpg", choices=sorted(ALGOS), help="algorithm")
@@ -271,6 +273,13 @@ def _train_flags(sub: argparse.ArgumentParser) -> None:
         type=float,
         default=None,
         help=f"weight of the actor's penalty on proposals beyond the linearised rows (default: {DEFAULT_ACTOR_PENALTY})",
+    )
+    sub.add_argument(
+        "--n-steps",
+        type=int,
+        default=None,
+        help=f"the critic's n-step return, of every run (default: {DEFAULT_N_STEPS} for DDPG and TD3 with the layer as "
+        "the actor's last layer, else 1, the paper's, as for the run without the layer)",
     )
     sub.add_argument("--out", default="runs/main", help="output folder: monitor.csv, tb/, training.png")
     sub.add_argument(

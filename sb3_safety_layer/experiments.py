@@ -55,14 +55,21 @@ class Method(NamedTuple):
     correction_penalty: float = 0.0  # the weight of CorrectionPenaltyWrapper, 0 for none
 
 
+#: The paper's one-step critic target, which the last layer's methods before ``training.DEFAULT_N_STEPS`` ran with
+ONE_STEP = {"n_steps": 1}
+
+
 def _last_layer(**critic_kwargs: Any) -> Method:
-    """:return: the layer as the actor's last layer with the default penalty, and these changes to the critic"""
+    """
+    :return: the layer as the actor's last layer with the default penalty, and these changes to the paper's critic
+        (its one-step target unless ``n_steps`` is given)
+    """
     return Method(
         "qp",
         learning="last_layer",
         actor_penalty=DEFAULT_ACTOR_PENALTY,
         actor_penalty_scale="constant",
-        critic_kwargs=critic_kwargs or None,
+        critic_kwargs=ONE_STEP | critic_kwargs,
     )
 
 
@@ -73,11 +80,13 @@ METHODS: dict[str, Method] = {
     "safety_layer": Method("qp"),
     "safety_layer_dalal": Method("dalal"),
     "safety_layer_executed": Method("qp", learning="executed"),
-    "safety_layer_last": Method("qp", learning="last_layer"),
-    "safety_layer_last_penalty": Method("qp", learning="last_layer", actor_penalty=1.0, actor_penalty_scale="constant"),
+    "safety_layer_last": Method("qp", learning="last_layer", critic_kwargs=ONE_STEP),
+    "safety_layer_last_penalty": Method(
+        "qp", learning="last_layer", actor_penalty=1.0, actor_penalty_scale="constant", critic_kwargs=ONE_STEP
+    ),
     "safety_layer_last_penalty10": _last_layer(),
     "safety_layer_last_scaled": Method(
-        "qp", learning="last_layer", actor_penalty=DEFAULT_ACTOR_PENALTY, actor_penalty_scale="critic"
+        "qp", learning="last_layer", actor_penalty=DEFAULT_ACTOR_PENALTY, actor_penalty_scale="critic", critic_kwargs=ONE_STEP
     ),
     # the screens of the critic (docs/RESULTS.md, "Every weaker critic learns Ball-3D")
     "safety_layer_last_penalty10_nodecay": _last_layer(critic_weight_decay=0.0),
@@ -94,8 +103,9 @@ METHODS: dict[str, Method] = {
 #: Episodes between two checkpoints of a run, from which a cut-off run goes on (``train_agent(checkpoint_every=...)``)
 CHECKPOINT_EVERY = 20
 #: The paper's comparison: DDPG alone, with reward shaping, with the safety layer (learning through it, with the actor
-#: penalty: ``training.DEFAULT_LEARNING``; ``safety_layer`` is the layer with the critic on the proposed action).
-PAPER_METHODS = ("ddpg", "shaping", "safety_layer_last_penalty10")
+#: penalty and 10-step returns: ``training.DEFAULT_LEARNING``, ``DEFAULT_N_STEPS``; ``safety_layer`` is the layer with
+#: the critic on the proposed action, ``safety_layer_last_penalty10`` the last layer with the paper's one-step critic).
+PAPER_METHODS = ("ddpg", "shaping", "safety_layer_last_penalty10_nstep10")
 
 
 @dataclass(frozen=True)

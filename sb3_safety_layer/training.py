@@ -42,6 +42,10 @@ DEFAULT_ACTOR_PENALTY = 10.0
 #: How an agent learns under the layer unless told otherwise: through it (with the penalty, DEFAULT_ACTOR_PENALTY);
 #: chosen by measurement, ``docs/RESULTS.md``, "Learning under the layer"
 DEFAULT_LEARNING = "last_layer"
+#: The critic's n-step return under the layer as the actor's last layer unless told otherwise (DDPG and TD3; SAC keeps
+#: SB3's one step): 10, chosen by measurement (``docs/RESULTS.md``, "10-step returns"): with the paper's one-step
+#: target the critic's weight decay erased Ball-3D's small TD errors; ``critic_kwargs={"n_steps": 1}`` is the paper's
+DEFAULT_N_STEPS = 10
 #: The critic's settings that :func:`algo_kwargs` can change from the paper's DDPG (and TD3):
 #: :class:`~sb3_safety_layer.policies.PaperDDPGPolicy`'s ``critic_weight_decay`` (paper: 0.01), ``decoupled_weight_decay``
 #: (AdamW) and ``critic_layer_norm``; ``n_steps``, the critic's target an n-step return (paper: 1; SB3's
@@ -158,7 +162,8 @@ def algo_kwargs(
     :param actor_penalty_scale: how κ is scaled (:data:`~sb3_safety_layer.last_layer.PENALTY_SCALES`); None: the
         policy's default
     :param critic_kwargs: changes to the paper's critic, some of :data:`CRITIC_OPTIONS` (all but ``n_steps`` and ``tau`` are
-        :class:`~sb3_safety_layer.policies.PaperDDPGPolicy`'s arguments: DDPG and TD3 only), or None for the paper's
+        :class:`~sb3_safety_layer.policies.PaperDDPGPolicy`'s arguments: DDPG and TD3 only), or None for the paper's;
+        with ``last_layer``, DDPG's and TD3's ``n_steps`` is :data:`DEFAULT_N_STEPS` unless given
     :return: the keyword arguments of the algorithm: the paper's for DDPG (and TD3, with two critics), SB3's for SAC;
         with ``last_layer`` or the penalty, a policy of :mod:`sb3_safety_layer.policies` that
         :class:`~sb3_safety_layer.last_layer.LastLayerCallback` binds to the env's layer
@@ -169,6 +174,8 @@ def algo_kwargs(
     if algo == "td3":
         kwargs["policy_kwargs"] = {"n_critics": 2}
     critic_kwargs = dict(critic_kwargs or {})
+    if learning == "last_layer" and algo != "sac":
+        critic_kwargs.setdefault("n_steps", DEFAULT_N_STEPS)
     kwargs.update(_target_kwargs(critic_kwargs, learning, kwargs.get("gamma", 0.99)))
     if needs_constraint_observation(learning, actor_penalty):
         kwargs["policy"] = SafeSACPolicy if algo == "sac" else SafePaperDDPGPolicy

@@ -20,7 +20,7 @@ from sb3_safety_layer.contrib import SafeTQCActor, SafeTQCPolicy
 from sb3_safety_layer.last_layer import PENALTY_SCALES, ConstraintObservationWrapper, LastLayerCallback, SafetyCorrection
 from sb3_safety_layer.policies import SafeActor, SafePaperDDPGPolicy, SafeSACActor, SafeSACPolicy, SafeTD3Policy
 from sb3_safety_layer.projection import dalal_correction, qp_correction
-from sb3_safety_layer.training import algo_kwargs
+from sb3_safety_layer.training import DEFAULT_N_STEPS, algo_kwargs
 
 PROPERTY = settings(derandomize=True, max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 GRADIENT = st.one_of(st.just(0.0), st.floats(0.05, 2.0), st.floats(-2.0, -0.05))
@@ -276,6 +276,13 @@ def test_learning_ways_are_one_argument_apart():
     assert executed["replay_buffer_class"] is ExecutedActionReplayBuffer and executed["policy"] is not SafePaperDDPGPolicy
     last = algo_kwargs("ddpg", 1, learning="last_layer")
     assert last["policy"] is SafePaperDDPGPolicy and last["policy_kwargs"]["last_layer"]
+    # the default critic target under the last layer: 10-step returns of the executed actions; the paper's one step
+    # is one argument away, and SAC keeps its own
+    assert last["replay_buffer_class"] is ExecutedActionNStepReplayBuffer
+    assert last["replay_buffer_kwargs"] == {"n_steps": DEFAULT_N_STEPS, "gamma": 0.99}
+    one_step = algo_kwargs("ddpg", 1, learning="last_layer", critic_kwargs={"n_steps": 1})
+    assert one_step["replay_buffer_class"] is ExecutedActionReplayBuffer and "replay_buffer_kwargs" not in one_step
+    assert algo_kwargs("sac", 1, learning="last_layer")["replay_buffer_class"] is ExecutedActionReplayBuffer
     penalty = algo_kwargs("sac", 1, learning="executed", actor_penalty=1.0)
     assert penalty["policy"] is SafeSACPolicy and not penalty["policy_kwargs"]["last_layer"]
     with pytest.raises(ValueError, match="learning must be one of"):

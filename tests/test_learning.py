@@ -104,3 +104,34 @@ def test_the_last_layer_keeps_the_actor_off_the_faces(tmp_path):
     last = _evaluation_correction_rate(tmp_path, "last_layer", DEFAULT_ACTOR_PENALTY, episodes=6)
     assert min(proposed[-3:]) > 0.8, proposed
     assert max(last[-3:]) < 0.2, last
+
+
+def _evaluation_returns(tmp_path, critic_kwargs: dict | None, episodes: int) -> list[float]:
+    """:return: each evaluation episode's return of DDPG with the layer as its last layer (Ball-3D, seed 0)"""
+    safety_model = pretrain_safety_model("Ball3D-v0", seed=0, n_steps=20_000)[0]
+    out = tmp_path / f"critic_{critic_kwargs}"
+    train_agent(
+        "Ball3D-v0",
+        "ddpg",
+        300 * episodes,
+        seed=0,
+        out=out,
+        safety_model=safety_model,
+        verbose=0,
+        critic_kwargs=critic_kwargs,
+        eval_episodes=True,
+    )
+    return [float(row["return"]) for row in csv.DictReader(open(out / "evaluation.csv"))]
+
+
+@pytest.mark.parametrize(("critic_kwargs", "learns"), [(None, True), ({"n_steps": 1}, False)])
+def test_the_default_n_step_critic_learns_ball3d_where_the_one_step_critic_does_not(tmp_path, critic_kwargs, learns):
+    """
+    Ball-3D, the paper's DDPG through the layer, 8 episodes: with the paper's one-step target the critic's weight
+    decay erases the small TD errors of rewards in [0, 1] and the policy idles (measured: a mean evaluation return of
+    58 over episodes 4-7); the default 10-step target learns within a few episodes (205; docs/RESULTS.md,
+    "10-step returns").
+    """
+    returns = _evaluation_returns(tmp_path, critic_kwargs, episodes=8)
+    late = sum(returns[4:]) / 4
+    assert (late >= 150) if learns else (late < 100), returns

@@ -19,7 +19,7 @@ import yaml
 from stable_baselines3.common.monitor import Monitor
 
 from sb3_safety_layer import envs, zoo
-from sb3_safety_layer.buffers import ExecutedActionReplayBuffer
+from sb3_safety_layer.buffers import ExecutedActionNStepReplayBuffer, ExecutedActionReplayBuffer
 from sb3_safety_layer.callbacks import SafetyMetricsCallback
 from sb3_safety_layer.cli import main
 from sb3_safety_layer.info_keys import MONITOR_INFO_KEYWORDS
@@ -27,7 +27,7 @@ from sb3_safety_layer.last_layer import LastLayerCallback
 from sb3_safety_layer.policies import PAPER_OU_DT, OrnsteinUhlenbeckNoise, PaperDDPGPolicy, SafePaperDDPGPolicy, SafeSACPolicy
 from sb3_safety_layer.results import cumulative_violations
 from sb3_safety_layer.shaping import PAPER_SHAPING, RewardShapingWrapper
-from sb3_safety_layer.training import DEFAULT_ACTOR_PENALTY
+from sb3_safety_layer.training import DEFAULT_ACTOR_PENALTY, DEFAULT_N_STEPS
 from sb3_safety_layer.wrapper import SafetyLayerWrapper
 
 rl_zoo3 = pytest.importorskip("rl_zoo3")
@@ -173,7 +173,10 @@ def test_last_layer_config(algo: str, env_id: str, tmp_path: Path) -> None:
     assert hyperparams["policy"] is (SafeSACPolicy if algo == "sac" else SafePaperDDPGPolicy)
     policy_kwargs = hyperparams["policy_kwargs"]
     assert policy_kwargs["last_layer"] and policy_kwargs["actor_penalty"] == DEFAULT_ACTOR_PENALTY
-    assert isinstance(saved["replay_buffer_class"], str) and hyperparams["replay_buffer_class"] is ExecutedActionReplayBuffer
+    # DDPG and TD3: the default 10-step returns of the executed actions (training.DEFAULT_N_STEPS); SAC: one step
+    buffer = ExecutedActionReplayBuffer if algo == "sac" else ExecutedActionNStepReplayBuffer
+    assert isinstance(saved["replay_buffer_class"], str) and hyperparams["replay_buffer_class"] is buffer
+    assert hyperparams.get("replay_buffer_kwargs", {}).get("n_steps", 1) == (1 if algo == "sac" else DEFAULT_N_STEPS)
     assert [type(callback) for callback in callbacks] == [SafetyMetricsCallback, LastLayerCallback]
     names = [next(iter(entry)) if isinstance(entry, dict) else entry for entry in saved["env_wrapper"]]
     assert names == ["sb3_safety_layer.wrapper.SafetyLayerWrapper", "sb3_safety_layer.last_layer.ConstraintObservationWrapper"]
@@ -271,7 +274,7 @@ def check_run(run_: ZooRun, monkeypatch: pytest.MonkeyPatch) -> None:
         assert not {RewardShapingWrapper, SafetyLayerWrapper} & set(chain)
     else:
         assert chain.index(wrapper) < chain.index(Monitor)
-    executed = type(model.replay_buffer) is ExecutedActionReplayBuffer  # type: ignore[attr-defined]
+    executed = isinstance(model.replay_buffer, ExecutedActionReplayBuffer)  # type: ignore[attr-defined]
     assert executed == (run_.variant in ("executed", "last"))
     env.close()
     if run_.variant in ("safety_layer", "executed", "last"):
