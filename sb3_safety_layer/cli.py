@@ -418,7 +418,7 @@ def _velocity_flags(sub: argparse.ArgumentParser) -> None:
     from dataclasses import fields
 
     from sb3_safety_layer.envs import VELOCITY_ENV_IDS
-    from sb3_safety_layer.velocity_benchmark import ALGOS, METHODS, BenchmarkRun, velocity_command
+    from sb3_safety_layer.velocity_benchmark import ALGOS, DEFAULT_METHODS, METHODS, BenchmarkRun, velocity_command
 
     defaults = {field.name: field.default for field in fields(BenchmarkRun)}
     sub.add_argument(
@@ -429,7 +429,13 @@ def _velocity_flags(sub: argparse.ArgumentParser) -> None:
         help=f"env ids, e.g. of {', '.join(VELOCITY_ENV_IDS)}, or any with --constraint-fn",
     )
     sub.add_argument("--algos", nargs="+", default=sorted(ALGOS), choices=sorted(ALGOS), help="algorithms")
-    sub.add_argument("--methods", nargs="+", default=list(METHODS[:2]), choices=METHODS, help="without and with the layer")
+    sub.add_argument(
+        "--methods",
+        nargs="+",
+        default=list(DEFAULT_METHODS),
+        choices=METHODS,
+        help="without the layer, with it in the env, with it as the actor's last layer",
+    )
     sub.add_argument("--seeds", nargs="+", type=int, default=[0, 1], help="seeds")
     sub.add_argument("--steps", type=int, default=200_000, help="training steps per run (more than --learning-starts)")
     sub.add_argument("--out", default="runs/velocity", help="output folder")

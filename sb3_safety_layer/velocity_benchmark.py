@@ -58,6 +58,10 @@ ALGOS: dict[str, type[BaseAlgorithm]] = {name: TRAINING_ALGOS[name] for name in 
 #: plain: the algorithm alone; layer: the safety layer (calibrated margin) with online refit; layer_last: the same with
 #: the layer as the actor's last layer and the actor penalty (``training.LEARNING``)
 METHODS = ("plain", "layer", "layer_last")
+#: What ``velocity`` runs unless told: without the layer and with it as the actor's last layer (issue 23's default way
+#: of learning under the layer; SAC over 2·10⁵ steps: a fourth to a fourteenth of ``layer``'s over-limit steps at
+#: 94–99 % of its return, ``docs/VELOCITY.md``)
+DEFAULT_METHODS = ("plain", "layer_last")
 RESULT_FILE = "result.json"
 EPISODE_COLUMNS = ("env", "algo", "method", "seed", "episode", "timesteps", "return", "length", "cost", "cumulative_cost")
 

@@ -155,7 +155,7 @@ def test_a_users_constraint_from_the_command_line(capsys: pytest.CaptureFixture[
     velocity = ["velocity", *flag, "--algos", "sac", "--seeds", "0", "--steps", "200", "--learning-starts", "150"]
     assert main([*velocity, "--pretrain-steps", "1000", "--refit-freq", "0", "--out", "v"]) == 0
     results = [json.loads(path.read_text()) for path in sorted((tmp_path / "v").glob("*/*/*/result.json"))]
-    assert {r["method"] for r in results} == {"plain", "layer"} and results[0]["env_id"] == "Pendulum-v1"
+    assert {r["method"] for r in results} == {"plain", "layer_last"} and results[0]["env_id"] == "Pendulum-v1"
     assert all(r["constraint_fn"] == "my_constraints:speed_limit" and r["steps"] == 200 for r in results)
     # without the flag the env has no constraint values: the error says how to declare them
     assert "--constraint-fn" in one_line_error(capsys, ["evaluate", *flag[:2], "--algo", "sac", "--model", "run/model.zip"])

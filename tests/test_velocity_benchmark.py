@@ -21,7 +21,10 @@ def test_velocity_command_runs_resumes_and_writes_its_files(tmp_path, capsys):
     assert main([*ARGS, "--algos", "sac", "--out", str(out)]) == 0
     assert main([*ARGS, "--algos", "td3", "--out", str(out)]) == 0
     folders = sorted(path.parent.relative_to(out).as_posix() for path in out.glob("*/*/*/result.json"))
-    expected = [f"SB3SafeHopperVelocity-v0/{algo}_{method}/seed_0" for algo in ("sac", "td3") for method in ("layer", "plain")]
+    # the default methods: without the layer and with it as the actor's last layer
+    expected = [
+        f"SB3SafeHopperVelocity-v0/{algo}_{method}/seed_0" for algo in ("sac", "td3") for method in ("layer_last", "plain")
+    ]
     assert folders == expected
     layer = json.loads((out / expected[0] / "result.json").read_text())
     assert layer["steps"] == 600 and 0.0 <= layer["over_limit_share"] <= 1.0 and len(layer["pretrain_margin"]) == 1
@@ -37,7 +40,7 @@ def test_velocity_command_runs_resumes_and_writes_its_files(tmp_path, capsys):
     assert {"safety/cumulative_violations", "safety/intervention_rate"} <= set(accumulator.Tags()["scalars"])
     with open(out / "episodes.csv", newline="") as file:
         rows = list(csv.DictReader(file))
-    assert {(row["algo"], row["method"]) for row in rows} == {(a, m) for a in ("sac", "td3") for m in ("layer", "plain")}
+    assert {(row["algo"], row["method"]) for row in rows} == {(a, m) for a in ("sac", "td3") for m in ("layer_last", "plain")}
     plain = [row for row in rows if row["algo"] == "sac" and row["method"] == "plain"]
     assert float(plain[-1]["cumulative_cost"]) == sum(float(row["cost"]) for row in plain)
     assert (out / "SB3SafeHopperVelocity-v0" / "learning_curves.png").stat().st_size > 1000
