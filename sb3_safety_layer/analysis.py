@@ -463,11 +463,11 @@ def _numbers(values: np.ndarray) -> str:
     return ", ".join(f"{value:.3g}" for value in values)
 
 
-def probe_report(runs: list[RunRecord]) -> str:
-    """:return: a table of :func:`probe_agent` on the DDPG and TD3 runs that kept their agent"""
+def probe_report(runs: list[RunRecord], episodes: int = 5) -> str:
+    """:return: a table of :func:`probe_agent` on the last ``episodes`` of the DDPG and TD3 runs that kept their agent"""
     kept = [r for r in runs if r.folder and (r.folder / "model.zip").is_file() and r.settings["algo"] in ("ddpg", "td3")]
-    lines = ["The final agents on their last 5 training episodes' states:", "", "| method | seed | probe |", "|---|---|---|"]
-    lines += [f"| {run.method} | {run.seed} | {probe_agent(run.folder)} |" for run in kept]  # type: ignore[arg-type]
+    lines = [f"The final agents on their last {episodes} training episodes' states:", "", "| method | seed | probe |"]
+    lines += ["|---|---|---|", *(f"| {run.method} | {run.seed} | {probe_agent(run.folder, episodes)} |" for run in kept)]  # type: ignore[arg-type]
     return "\n".join(lines) if kept else "No run kept its agent (model.zip) to probe."
 
 

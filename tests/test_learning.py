@@ -74,10 +74,14 @@ def test_train_command_prints_summary_and_writes_logs(tmp_path):
     assert (tmp_path / "training.png").is_file() and (tmp_path / "safety_model.pt").is_file()
 
 
-def _evaluation_correction_rate(tmp_path, learning: str, actor_penalty: float, episodes: int) -> list[float]:
-    """:return: the share of each evaluation episode's steps whose proposal a layer corrected (DDPG, Ball-3D, seed 0)"""
+def _evaluation_column(tmp_path, column: str, episodes: int, **learning) -> list[float]:
+    """
+    :param learning: ``train_agent``'s ways of learning under the layer (``learning``, ``actor_penalty``,
+        ``critic_kwargs``)
+    :return: one column of each evaluation episode's row (DDPG with the layer, Ball-3D, seed 0)
+    """
     safety_model = pretrain_safety_model("Ball3D-v0", seed=0, n_steps=20_000)[0]
-    out = tmp_path / f"{learning}_{actor_penalty}"
+    out = tmp_path / "_".join(f"{key}_{value}" for key, value in learning.items())
     train_agent(
         "Ball3D-v0",
         "ddpg",
@@ -86,12 +90,10 @@ def _evaluation_correction_rate(tmp_path, learning: str, actor_penalty: float, e
         out=out,
         safety_model=safety_model,
         verbose=0,
-        learning=learning,
-        actor_penalty=actor_penalty,
         eval_episodes=True,
+        **learning,
     )
-    rows = list(csv.DictReader(open(out / "evaluation.csv")))
-    return [float(row["intervention_rate"]) for row in rows]
+    return [float(row[column]) for row in csv.DictReader(open(out / "evaluation.csv"))]
 
 
 def test_the_last_layer_keeps_the_actor_off_the_faces(tmp_path):
@@ -100,28 +102,10 @@ def test_the_last_layer_keeps_the_actor_off_the_faces(tmp_path):
     corner within a few episodes and the layer corrects nearly every step; through the layer as its last layer, with
     the penalty, the deterministic policy stays off the faces (docs/RESULTS.md).
     """
-    proposed = _evaluation_correction_rate(tmp_path, "proposed", 0.0, episodes=6)
-    last = _evaluation_correction_rate(tmp_path, "last_layer", DEFAULT_ACTOR_PENALTY, episodes=6)
+    proposed = _evaluation_column(tmp_path, "intervention_rate", 6, learning="proposed", actor_penalty=0.0)
+    last = _evaluation_column(tmp_path, "intervention_rate", 6, learning="last_layer", actor_penalty=DEFAULT_ACTOR_PENALTY)
     assert min(proposed[-3:]) > 0.8, proposed
     assert max(last[-3:]) < 0.2, last
-
-
-def _evaluation_returns(tmp_path, critic_kwargs: dict | None, episodes: int) -> list[float]:
-    """:return: each evaluation episode's return of DDPG with the layer as its last layer (Ball-3D, seed 0)"""
-    safety_model = pretrain_safety_model("Ball3D-v0", seed=0, n_steps=20_000)[0]
-    out = tmp_path / f"critic_{critic_kwargs}"
-    train_agent(
-        "Ball3D-v0",
-        "ddpg",
-        300 * episodes,
-        seed=0,
-        out=out,
-        safety_model=safety_model,
-        verbose=0,
-        critic_kwargs=critic_kwargs,
-        eval_episodes=True,
-    )
-    return [float(row["return"]) for row in csv.DictReader(open(out / "evaluation.csv"))]
 
 
 @pytest.mark.parametrize(("critic_kwargs", "learns"), [(None, True), ({"n_steps": 1}, False)])
@@ -132,6 +116,6 @@ def test_the_default_n_step_critic_learns_ball3d_where_the_one_step_critic_does_
     58 over episodes 4-7); the default 10-step target learns within a few episodes (205; docs/RESULTS.md,
     "10-step returns").
     """
-    returns = _evaluation_returns(tmp_path, critic_kwargs, episodes=8)
+    returns = _evaluation_column(tmp_path, "return", 8, critic_kwargs=critic_kwargs)
     late = sum(returns[4:]) / 4
     assert (late >= 150) if learns else (late < 100), returns
