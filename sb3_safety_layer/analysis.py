@@ -5,7 +5,7 @@ safety layer corrected, and a figure of the positions visited in early and late 
 (``python -m sb3_safety_layer analyze``).
 
 Each run folder holds ``run.json`` (its settings), ``monitor.csv`` (one row per episode) and ``trajectories.npz``
-(:class:`sb3_safety_layer.callbacks.TrajectoryRecorder`: the observation of every step).
+(:class:`sb3_safety_layer.callbacks.TrajectoryRecorder`: the env's observation of every step).
 """
 
 from __future__ import annotations
@@ -77,8 +77,8 @@ def read_run(folder: str | Path) -> RunRecord:
     monitor = read_monitor(folder / "monitor.csv")
     with np.load(folder / "trajectories.npz") as data:
         bounds = np.cumsum(data["episode_lengths"])[:-1]
-        steps = np.split(data["observations"], bounds)
-        finals = data["final_observations"]
+        steps = np.split(data["observations"].astype(np.float32), bounds)  # float16 in runs since 2026-12-24
+        finals = data["final_observations"].astype(np.float32)
         episodes = [np.vstack([obs, final[None]]) for obs, final in zip(steps, finals, strict=True)]
         intervened = np.split(data["intervened"], bounds)
         corrections = np.split(data["correction_norms"], bounds) if "correction_norms" in data else None
@@ -441,7 +441,10 @@ def probe_agent(folder: str | Path, episodes: int = 5, coordinate: int = 1) -> s
     agent = TD3.load(folder / "model.zip", device="cpu")
     with np.load(folder / "trajectories.npz") as data:
         steps = int(data["episode_lengths"][-episodes:].sum())
-        obs = th.as_tensor(data["observations"][-steps:], dtype=th.float32)
+        whole = data["tail_observations"] if "tail_observations" in data else data["observations"]
+        if len(whole) < steps:
+            raise ValueError(f"{folder} keeps the whole observations of fewer than the last {episodes} episodes")
+        obs = th.as_tensor(whole[-steps:], dtype=th.float32)
     actor = agent.actor
     with th.no_grad():
         pre = actor.mu[:-1](actor.extract_features(obs, actor.features_extractor)).numpy()

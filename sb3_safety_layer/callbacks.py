@@ -702,18 +702,34 @@ class TrajectoryRecorder(BaseCallback):
     Record where every training episode went, for the analysis of a run (``sb3_safety_layer.analysis``): per step
     the observation the action was taken in, whether the safety layer corrected the action and by how much (``info``
     keys ``safety_intervened`` and ``safety_correction_norm``; False and 0 without the layer); per episode its final
-    observation. Saved at the end of training with ``numpy.savez_compressed`` as ``observations`` (float32, one row
-    per step, episodes one after the other), ``intervened`` (bool per step), ``correction_norms`` (float32 per step),
-    ``episode_lengths`` (int per episode) and ``final_observations`` (float32, one row per episode). Unfinished
-    episodes are left out; episodes are in the order they ended.
+    observation. Saved at the end of training (:func:`write_trajectories`). Unfinished episodes are left out;
+    episodes are in the order they ended.
 
     :param path: the ``.npz`` file to write
+    :param columns: keep the first ``columns`` values of each observation (``None``: all)
+    :param full_episodes: also keep the whole float32 observations of the last ``full_episodes`` episodes' steps
+        (``tail_observations``), for a look at the final agent (``analysis.probe_agent``)
+    :param dtype: the float type of ``observations`` and ``final_observations``
     :param verbose: verbosity
     """
 
-    def __init__(self, path: str, verbose: int = 0) -> None:
+    def __init__(
+        self,
+        path: str,
+        columns: int | None = None,
+        full_episodes: int = 0,
+        dtype: type[np.floating] = np.float32,
+        verbose: int = 0,
+    ) -> None:
         super().__init__(verbose)
+        if columns is not None and columns < 1:
+            raise ValueError(f"columns must be None or >= 1, got {columns}")
+        if full_episodes < 0:
+            raise ValueError(f"full_episodes must be >= 0, got {full_episodes}")
         self.path = path
+        self.columns = columns
+        self.full_episodes = full_episodes
+        self.dtype = dtype
         self.episodes: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
         self._running: list[tuple[list[np.ndarray], list[bool], list[float]]] = []
 
@@ -751,15 +767,45 @@ class TrajectoryRecorder(BaseCallback):
 
     def save(self) -> None:
         """Write the finished episodes to :attr:`path`."""
-        dim = self.episodes[0][0].shape[1] if self.episodes else 0
-        np.savez_compressed(
-            self.path,
-            observations=np.concatenate([e[0] for e in self.episodes]) if self.episodes else np.zeros((0, dim), np.float32),
-            intervened=np.concatenate([e[1] for e in self.episodes]) if self.episodes else np.zeros(0, bool),
-            correction_norms=np.concatenate([e[2] for e in self.episodes]) if self.episodes else np.zeros(0, np.float32),
-            episode_lengths=np.array([len(e[1]) for e in self.episodes], dtype=np.int64),
-            final_observations=np.stack([e[3] for e in self.episodes]) if self.episodes else np.zeros((0, dim), np.float32),
-        )
+        write_trajectories(self.path, self.episodes, self.columns, self.full_episodes, self.dtype)
+
+
+def write_trajectories(
+    path: str | Path,
+    episodes: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]],
+    columns: int | None = None,
+    full_episodes: int = 0,
+    dtype: type[np.floating] = np.float32,
+) -> None:
+    """
+    Write episodes with ``numpy.savez_compressed``: ``observations`` (``dtype``, one row per step, episodes one
+    after the other, the first ``columns`` values), ``intervened`` (bool per step), ``correction_norms`` (float32 per
+    step), ``episode_lengths`` (int per episode), ``final_observations`` (``dtype``, one row per episode, the first
+    ``columns`` values) and, if ``full_episodes > 0``, ``tail_observations`` (float32, the whole observations of the
+    last ``full_episodes`` episodes' steps). A 1000-episode Ball-3D run as reproduce keeps it (9 of 15 values, float16,
+    10 whole episodes) takes 4.9 MB, all of it as float32 16.5 MB.
+
+    :param path: the ``.npz`` file
+    :param episodes: per episode its observations ``(n, dim)``, corrected flags ``(n,)``, correction norms ``(n,)``
+        and final observation ``(dim,)``
+    :param columns: the observation values kept (``None``: all)
+    :param full_episodes: the last episodes whose whole observations are kept too
+    :param dtype: the float type of the kept observation values
+    """
+    dim = episodes[0][0].shape[1] if episodes else 0
+    kept = slice(0, columns)
+    observations = np.concatenate([e[0] for e in episodes]) if episodes else np.zeros((0, dim), np.float32)
+    arrays: dict[str, Any] = {
+        "observations": observations[:, kept].astype(dtype),
+        "intervened": np.concatenate([e[1] for e in episodes]) if episodes else np.zeros(0, bool),
+        "correction_norms": np.concatenate([e[2] for e in episodes]) if episodes else np.zeros(0, np.float32),
+        "episode_lengths": np.array([len(e[1]) for e in episodes], dtype=np.int64),
+        "final_observations": (np.stack([e[3] for e in episodes]) if episodes else np.zeros((0, dim)))[:, kept].astype(dtype),
+    }
+    if full_episodes:
+        tail = sum(len(e[1]) for e in episodes[-full_episodes:])
+        arrays["tail_observations"] = observations[len(observations) - tail :].astype(np.float32)
+    np.savez_compressed(path, **arrays)
 
 
 def find_safety_models(venv: VecEnv) -> list[SafetySignalModel]:

@@ -46,6 +46,9 @@ DEFAULT_LEARNING = "last_layer"
 #: SB3's one step): 10, chosen by measurement (``docs/RESULTS.md``, "10-step returns"): with the paper's one-step
 #: target the critic's weight decay erased Ball-3D's small TD errors; ``critic_kwargs={"n_steps": 1}`` is the paper's
 DEFAULT_N_STEPS = 10
+#: The last episodes whose whole observations (with an appended ``c(s)``) ``record_trajectories`` keeps, at float32:
+#: what ``analysis.probe_agent`` feeds the final agent
+TRAJECTORY_FULL_EPISODES = 10
 #: The critic's settings that :func:`algo_kwargs` can change from the paper's DDPG (and TD3):
 #: :class:`~sb3_safety_layer.policies.PaperDDPGPolicy`'s ``critic_weight_decay`` (paper: 0.01), ``decoupled_weight_decay``
 #: (AdamW) and ``critic_layer_norm``; ``n_steps``, the critic's target an n-step return (paper: 1; SB3's
@@ -355,7 +358,9 @@ def train_agent(
     :param verbose: verbosity of the callback (1: summary at the end)
     :param max_episodes: stop after this many episodes (the paper's budgets are in episodes), or None
     :param noise_dt: time step of the Ornstein-Uhlenbeck noise of DDPG and TD3
-    :param record_trajectories: also write ``trajectories.npz`` (:class:`TrajectoryRecorder`)
+    :param record_trajectories: also write ``trajectories.npz`` (:class:`TrajectoryRecorder`: the env's own
+        observation values as float16, without an appended ``c(s)``, and the last
+        :data:`TRAJECTORY_FULL_EPISODES` episodes' whole observations)
     :param progress: print a line every this many episodes, or None
     :param learning: how the agent learns under the layer, one of :data:`LEARNING` (all but ``proposed`` need it);
         None: :data:`DEFAULT_LEARNING` with a layer, ``proposed`` without
@@ -436,7 +441,12 @@ def train_agent(
     if max_episodes is not None:
         callbacks.append(StopTrainingOnMaxEpisodes(max_episodes - progress_so_far["episodes"]))
     if record_trajectories:
-        stateful["trajectories"] = TrajectoryRecorder(str(out / "trajectories.npz"))
+        stateful["trajectories"] = TrajectoryRecorder(
+            str(out / "trajectories.npz"),
+            columns=int(np.prod(env.unwrapped.observation_space.shape)),  # type: ignore[arg-type]  # not c(s)
+            full_episodes=TRAJECTORY_FULL_EPISODES,
+            dtype=np.float16,
+        )
         callbacks.append(stateful["trajectories"])  # type: ignore[arg-type]
     if progress is not None:
         callbacks.append(EpisodeProgress(callback, progress))

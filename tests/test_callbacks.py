@@ -405,7 +405,8 @@ def test_trajectory_recorder_matches_the_monitor_and_the_layer(tmp_path: Path, s
     model = PPO("MlpPolicy", env, n_steps=128, batch_size=128, n_epochs=1, policy_kwargs=dict(net_arch=[16]), seed=1)
     metrics = SafetyMetricsCallback()
     recorder = TrajectoryRecorder(str(tmp_path / "trajectories.npz"))
-    model.learn(4 * 128 * 5, callback=[metrics, recorder])
+    thin = TrajectoryRecorder(str(tmp_path / "thin.npz"), columns=2, full_episodes=2, dtype=np.float16)
+    model.learn(4 * 128 * 5, callback=[metrics, recorder, thin])
 
     episodes = monitor_episodes(tmp_path)
     with np.load(tmp_path / "trajectories.npz") as data:
@@ -419,6 +420,14 @@ def test_trajectory_recorder_matches_the_monitor_and_the_layer(tmp_path: Path, s
     assert intervened.sum() == finished.interventions > 0
     assert norms.sum() == pytest.approx(finished.correction_norm, rel=1e-5)
     assert np.all((norms > 1e-9) == intervened)
+    with np.load(tmp_path / "thin.npz") as data:
+        assert data["observations"].dtype == np.float16 and data["final_observations"].dtype == np.float16
+        np.testing.assert_allclose(data["observations"], observations[:, :2], rtol=1e-3, atol=1e-3)
+        np.testing.assert_allclose(data["final_observations"], finals[:, :2], rtol=1e-3, atol=1e-3)
+        np.testing.assert_array_equal(data["tail_observations"], observations[-lengths[-2:].sum() :])
+        np.testing.assert_array_equal(data["intervened"], intervened)
+    with pytest.raises(ValueError, match="columns"):
+        TrajectoryRecorder("x.npz", columns=0)
 
 
 # ---------------------------------------------------------------------- the paper's evaluation episodes

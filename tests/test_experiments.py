@@ -66,6 +66,7 @@ def test_a_cut_off_run_is_not_counted_as_done(tmp_path: Path, trained: list[tupl
     length = int(read_monitor(folder / "monitor.csv")["l"][0])
     with np.load(folder / "trajectories.npz") as data:
         assert data["episode_lengths"].tolist() == [length] and data["observations"].shape == (length, 3)
+        assert data["observations"].dtype == np.float16 and data["tail_observations"].shape == (length, 3)
         assert not data["intervened"].any() and not data["correction_norms"].any()  # no layer
 
 
