@@ -133,18 +133,27 @@ class FloorLayer(SafetyLayer):
         return LayerStep(proposed, proposed.copy(), values[:, : self.model.num_constraints], [], [], [], 0.0)
 
 
+def ball3d_vec_env(n_envs: int, model: SafetySignalModel | None, floor: bool = False) -> VecEnv:
+    """
+    :return: ``make_vec_env("Ball3D-v0", n_envs)``: plain, in the batched wrapper, or in the wrapper with the
+        :class:`FloorLayer` (``floor``)
+    """
+    venv: VecEnv = make_vec_env("Ball3D-v0", n_envs=n_envs, seed=0)
+    if model is None:
+        return venv
+    layered = SafetyLayerVecEnvWrapper(venv, model)
+    if floor:
+        layered.safety_layer = FloorLayer(model, layered.safety_layer.action_space)
+    return layered
+
+
 def vec_env_us(n_envs: int, model: SafetySignalModel | None, steps: int, floor: bool = False) -> Callable[[], float]:
     """
-    :return: a call that times ``steps`` random-action steps of ``make_vec_env("Ball3D-v0", n_envs)``, µs per env step:
-        plain, wrapped, or wrapped with the :class:`FloorLayer` (``floor``)
+    :return: a call that times ``steps`` random-action steps of :func:`ball3d_vec_env`, µs per env step
     """
 
     def run() -> float:
-        venv: VecEnv = make_vec_env("Ball3D-v0", n_envs=n_envs, seed=0)
-        if model is not None:
-            venv = layered = SafetyLayerVecEnvWrapper(venv, model)
-            if floor:
-                layered.safety_layer = FloorLayer(model, layered.safety_layer.action_space)
+        venv = ball3d_vec_env(n_envs, model, floor)
         venv.reset()
         actions = np.random.default_rng(0).uniform(-1, 1, (steps, n_envs, 3)).astype(np.float32)
         start = time.process_time()
@@ -211,13 +220,11 @@ def step_rows(model: SafetySignalModel, s: Settings) -> list[Row]:
 # ---------------------------------------------------------------------------------------------------------
 
 
-def ppo_seconds(model: SafetySignalModel | None, steps: int) -> Callable[[], float]:
-    """:return: a call that times PPO learning ``steps`` steps on 8 Ball-3D envs, plain or with the batched layer"""
+def ppo_seconds(model: SafetySignalModel | None, steps: int, floor: bool = False) -> Callable[[], float]:
+    """:return: a call that times PPO learning ``steps`` steps on 8 Ball-3D envs (:func:`ball3d_vec_env`)"""
 
     def run() -> float:
-        venv: VecEnv = make_vec_env("Ball3D-v0", n_envs=8, seed=0)
-        venv = venv if model is None else SafetyLayerVecEnvWrapper(venv, model)
-        agent = PPO("MlpPolicy", venv, n_steps=256, batch_size=256, seed=0, device="cpu")
+        agent = PPO("MlpPolicy", ball3d_vec_env(8, model, floor), n_steps=256, batch_size=256, seed=0, device="cpu")
         start = time.process_time()
         agent.learn(steps)
         return time.process_time() - start
@@ -225,15 +232,27 @@ def ppo_seconds(model: SafetySignalModel | None, steps: int) -> Callable[[], flo
     return run
 
 
-def ddpg_seconds(model: SafetySignalModel | None, steps: int) -> Callable[[], float]:
-    """:return: a call that times DDPG with the paper's networks learning ``steps`` steps on Ball-1D"""
+def ddpg_seconds(model: SafetySignalModel | None, steps: int, updates: list[float]) -> Callable[[], float]:
+    """
+    :param updates: each call appends the CPU seconds its gradient steps (``DDPG.train``) took
+    :return: a call that times DDPG with the paper's networks learning ``steps`` steps on Ball-1D
+    """
 
     def run() -> float:
         env = gym.make("Ball1D-v0")
         env = env if model is None else SafetyLayerWrapper(env, model)
         agent = DDPG(env=env, seed=0, learning_starts=100, device="cpu", **paper_ddpg_kwargs(1))
+        train, spent = agent.train, [0.0]
+
+        def timed_train(*args: Any, **kwargs: Any) -> None:
+            begin = time.process_time()
+            train(*args, **kwargs)
+            spent[0] += time.process_time() - begin
+
+        agent.train = timed_train  # type: ignore[method-assign]
         start = time.process_time()
         agent.learn(steps)
+        updates.append(spent[0])
         return time.process_time() - start
 
     return run
@@ -241,9 +260,19 @@ def ddpg_seconds(model: SafetySignalModel | None, steps: int) -> Callable[[], fl
 
 def training_rows(ball3d: SafetySignalModel, ball1d: SafetySignalModel, s: Settings) -> list[Row]:
     """:return: PPO's and DDPG's throughput with the layer over without"""
-    ppo = best_of({"plain": ppo_seconds(None, s.ppo_steps), "layer": ppo_seconds(ball3d, s.ppo_steps)}, s.repeats)
-    ddpg = best_of({"plain": ddpg_seconds(None, s.ddpg_steps), "layer": ddpg_seconds(ball1d, s.ddpg_steps)}, s.repeats)
-    ppo_ratio, ddpg_ratio = ppo["plain"] / ppo["layer"], ddpg["plain"] / ddpg["layer"]
+    calls = {
+        "plain": ppo_seconds(None, s.ppo_steps),
+        "layer": ppo_seconds(ball3d, s.ppo_steps),
+        "floor": ppo_seconds(ball3d, s.ppo_steps, floor=True),
+    }
+    ppo = best_of(calls, s.repeats)
+    updates: dict[str, list[float]] = {"plain": [], "layer": []}
+    ddpg = best_of(
+        {name: ddpg_seconds(model, s.ddpg_steps, updates[name]) for name, model in (("plain", None), ("layer", ball1d))},
+        s.repeats,
+    )
+    ppo_ratio, ppo_floor, ddpg_ratio = ppo["plain"] / ppo["layer"], ppo["plain"] / ppo["floor"], ddpg["plain"] / ddpg["layer"]
+    update_ratio = min(updates["plain"]) / min(updates["layer"])
     return [
         Row(
             "PPO Ball-3D, 8 envs, batched wrapper: throughput vs plain",
@@ -254,9 +283,13 @@ def training_rows(ball3d: SafetySignalModel, ball1d: SafetySignalModel, s: Setti
             ppo_ratio >= 0.9,
         ),
         Row(
+            "  its floor", ppo_floor, f"{ppo_floor:.2f}x (the wrapper with the floor layer of the rows below)", "-", "-", None
+        ),
+        Row(
             "DDPG Ball-1D, paper's nets, layer vs plain",
             ddpg_ratio,
-            f"{ddpg_ratio:.3f}x ({s.ddpg_steps / ddpg['layer']:.0f} / {s.ddpg_steps / ddpg['plain']:.0f} steps/s)",
+            f"{ddpg_ratio:.3f}x ({s.ddpg_steps / ddpg['layer']:.0f} / {s.ddpg_steps / ddpg['plain']:.0f} steps/s; "
+            f"its gradient steps alone {update_ratio:.3f}x)",
             ">= 0.98x",
             "1.02x",
             ddpg_ratio >= 0.98,
