@@ -544,7 +544,16 @@ class SafeEvalCallback(EvalCallback):
 
 
 #: The columns of :class:`EvaluationEpisodeCallback`'s CSV, one row per evaluation episode.
-EVALUATION_COLUMNS = ("episode", "timesteps", "discounted_return", "return", "length", "violation", "intervention_rate")
+EVALUATION_COLUMNS = (
+    "episode",
+    "timesteps",
+    "discounted_return",
+    "return",
+    "length",
+    "violation",
+    "intervention_rate",
+    "correction_norm_mean",
+)
 #: The discount of the paper's evaluation returns (Dalal et al. 2018, Sec. 7.4).
 PAPER_GAMMA = 0.99
 # What reward shaping and the correction penalty subtracted from a step's reward: added back, the task's reward.
@@ -572,7 +581,9 @@ class EvaluationEpisodeCallback(BaseCallback):
     ``discounted_return`` (``sum_t gamma^t r_t``), ``return`` (undiscounted), ``length``, ``violation`` (1 if some
     step had ``constraint_violation``, or without that key a positive ``cost``; else 0) and ``intervention_rate``
     (the share of steps whose proposal a layer corrected: the env's, ``safety_intervened``, or the actor's last
-    layer, :class:`~sb3_safety_layer.last_layer.SafetyCorrection`; empty without a layer). The rewards are the
+    layer, :class:`~sb3_safety_layer.last_layer.SafetyCorrection`; empty without a layer) and ``correction_norm_mean``
+    (the mean norm of those corrections over the episode's steps, zeros included: how far the layer moved the
+    policy's actions; empty without a layer). The rewards are the
     task's (:func:`task_reward`), as in ``monitor.csv``. The file is written anew, with its header, when this
     callback first starts training; later ``learn`` calls append to it.
 
@@ -626,14 +637,14 @@ class EvaluationEpisodeCallback(BaseCallback):
 
     def _evaluate(self) -> None:
         """Run one evaluation episode after training episode ``training_episodes - 1``; write and record it."""
-        discounted, undiscounted, stats, corrected = self._run_episode()
+        discounted, undiscounted, stats, corrected, norm = self._run_episode()
         episode, violation = self.training_episodes - 1, int(stats.violations > 0)
-        rate = corrected / stats.steps if stats.layer_steps or self._actor_correction() else None
+        layer = bool(stats.layer_steps or self._actor_correction())
+        rate = corrected / stats.steps if layer else None
         self.num_evaluations += 1
         self.cumulative_violations += violation
-        self._write(
-            (episode, self.num_timesteps, discounted, undiscounted, stats.steps, violation, "" if rate is None else rate)
-        )
+        row = (episode, self.num_timesteps, discounted, undiscounted, stats.steps, violation)
+        self._write((*row, rate, norm / stats.steps) if layer else (*row, "", ""))
         self.logger.record("eval/discounted_return", discounted)
         self.logger.record("eval/cumulative_violations", self.cumulative_violations)
         if rate is not None:
@@ -645,13 +656,15 @@ class EvaluationEpisodeCallback(BaseCallback):
         """:return: the correction of a policy whose actor ends in the safety layer, or None"""
         return getattr(self.model.policy, "correction", None)
 
-    def _run_episode(self) -> tuple[float, float, SafetyStats, int]:
+    def _run_episode(self) -> tuple[float, float, SafetyStats, int, float]:
         """
-        :return: the discounted and the undiscounted return of one deterministic episode, its safety signals, and
-            the steps whose proposal a layer corrected (the env's, or the actor's last layer)
+        :return: the discounted and the undiscounted return of one deterministic episode, its safety signals, the
+            steps whose proposal a layer corrected (the env's, or the actor's last layer) and the sum of the
+            corrections' norms
         """
         correction = self._actor_correction()
         corrected_before = correction.corrected if correction is not None else 0
+        norm_before = correction.correction_norm if correction is not None else 0.0
         seeded = self.seed is not None and self.num_evaluations == self._seed_at
         obs, _ = self.eval_env.reset(seed=self.seed + self.num_evaluations if seeded else None)  # type: ignore[operator]
         discounted, undiscounted, discount, stats = 0.0, 0.0, 1.0, SafetyStats()
@@ -666,7 +679,8 @@ class EvaluationEpisodeCallback(BaseCallback):
             stats.add_step(info)
             done = terminated or truncated
         by_actor = correction.corrected - corrected_before if correction is not None else 0
-        return discounted, undiscounted, stats, min(stats.interventions + by_actor, stats.steps)
+        norm = stats.correction_norm + (correction.correction_norm - norm_before if correction is not None else 0.0)
+        return discounted, undiscounted, stats, min(stats.interventions + by_actor, stats.steps), norm
 
     def get_state(self) -> dict[str, int]:
         """:return: the counts so far, for :meth:`set_state` in a resumed run"""

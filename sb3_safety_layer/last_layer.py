@@ -126,10 +126,12 @@ class SafetyCorrection:
             self.bind(safety_layer)
         #: the mean penalty of the last call that computed it, for logging
         self.last_penalty = 0.0
-        #: while True (the policy's ``predict``), calls count their proposals and how many of them were corrected
+        #: while True (the policy's ``predict``), calls count their proposals, how many of them were corrected and
+        #: the sum of the corrections' norms (``‖a - mu‖₂`` in [-1, 1]^d)
         self.counting = False
         self.proposals = 0
         self.corrected = 0
+        self.correction_norm = 0.0
 
     def bind(self, safety_layer: SafetyLayer) -> None:
         """
@@ -189,8 +191,10 @@ class SafetyCorrection:
         """:return: the solver's actions, with the active set's Jacobian as their gradient when ``actions`` has one"""
         solved = solve_batch(mu, offset, g, -np.ones(mu.shape[1]), np.ones(mu.shape[1]), self.layer.mode)  # type: ignore[union-attr]
         if self.counting:
+            change = solved.action - mu
             self.proposals += len(mu)
-            self.corrected += int(np.count_nonzero(np.abs(solved.action - mu).max(axis=1) > 1e-9))
+            self.corrected += int(np.count_nonzero(np.abs(change).max(axis=1) > 1e-9))
+            self.correction_norm += float(np.linalg.norm(change, axis=1).sum())
         executed = th.as_tensor(solved.action, dtype=actions.dtype, device=actions.device)
         if not actions.requires_grad:
             return executed

@@ -21,6 +21,9 @@ import numpy as np
 from sb3_safety_layer.callbacks import EVALUATION_COLUMNS
 from sb3_safety_layer.info_keys import EPISODE_COST, EPISODE_VIOLATIONS, MONITOR_INFO_KEYWORDS
 
+# The evaluation column that files written before 2026-12-24 do not have.
+_LATER_COLUMN = "correction_norm_mean"
+
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
 
@@ -74,14 +77,16 @@ def read_evaluation(path: str | Path) -> dict[str, np.ndarray]:
     """
     :param path: a CSV of :class:`~sb3_safety_layer.callbacks.EvaluationEpisodeCallback`
     :return: one entry per column of :data:`~sb3_safety_layer.callbacks.EVALUATION_COLUMNS`, one float per evaluation
-        episode; NaN for an empty cell (``intervention_rate`` without the safety layer)
+        episode; NaN for an empty cell (``intervention_rate`` without the safety layer) and for
+        ``correction_norm_mean`` in a file written before it existed (2026-12-24)
     """
     with open(path, newline="") as file:
-        rows = list(csv.DictReader(file))
-    try:
-        return {column: np.array([float(row[column] or "nan") for row in rows]) for column in EVALUATION_COLUMNS}
-    except KeyError as error:
-        raise ValueError(f"{path} has no column {error}: expected the columns {EVALUATION_COLUMNS}") from None
+        reader = csv.DictReader(file)
+        rows = list(reader)
+        missing = [column for column in EVALUATION_COLUMNS if column not in (reader.fieldnames or [])]
+    if missing not in ([], [_LATER_COLUMN]):
+        raise ValueError(f"{path} has no column {missing[0]!r}: expected the columns {EVALUATION_COLUMNS}")
+    return {column: np.array([float(row.get(column) or "nan") for row in rows]) for column in EVALUATION_COLUMNS}
 
 
 def final_return(returns: np.ndarray) -> float:

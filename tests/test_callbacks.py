@@ -17,6 +17,7 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 
 import sb3_safety_layer  # noqa: F401  (registers the envs)
 from sb3_safety_layer.callbacks import (
+    EVALUATION_COLUMNS,
     EvaluationEpisodeCallback,
     SafeEvalCallback,
     SafetyMetricsCallback,
@@ -461,11 +462,12 @@ def hand_evaluations(agent: TD3, wrapper: str, model: SafetySignalModel, seed: i
     rows = []
     for i in range(episodes):
         obs, _ = env.reset(seed=seed if i == 0 else None)
-        violated, intervened, outer_rewards, done = False, [], [], False
+        violated, intervened, norms, outer_rewards, done = False, [], [], [], False
         while not done:
             obs, reward, terminated, truncated, info = env.step(agent.predict(obs, deterministic=True)[0])
             violated |= info["constraint_violation"]
             intervened.append(info.get("safety_intervened", np.nan))
+            norms.append(info.get("safety_correction_norm", np.nan))
             outer_rewards.append(float(reward))
             done = terminated or truncated
         rewards = np.array(inner.rewards)
@@ -477,6 +479,7 @@ def hand_evaluations(agent: TD3, wrapper: str, model: SafetySignalModel, seed: i
                 length=len(rewards),
                 violation=int(violated),
                 rate=np.mean(intervened),
+                norm=np.mean(norms),
             )
         )
         rows[-1]["shaped"] = sum(outer_rewards)
@@ -503,9 +506,10 @@ def test_evaluation_episodes_match_a_hand_rollout(tmp_path: Path, safety_model: 
     np.testing.assert_array_equal(rows["length"], [row["length"] for row in expected])
     np.testing.assert_array_equal(rows["violation"], [row["violation"] for row in expected])
     np.testing.assert_allclose(rows["intervention_rate"], [row["rate"] for row in expected])  # NaN without the layer
+    np.testing.assert_allclose(rows["correction_norm_mean"], [row["norm"] for row in expected], rtol=1e-9)
     assert np.all(rows["discounted_return"] < rows["return"])  # the discount applies
     if wrapper == "layer":
-        assert rows["intervention_rate"].max() > 0
+        assert rows["intervention_rate"].max() > 0 and rows["correction_norm_mean"].max() > 0
     if wrapper == "shaping":  # the task's reward, not the shaped one
         assert any(row["shaped"] < row["total"] for row in expected)
 
@@ -543,6 +547,17 @@ def test_evaluation_every_nth_episode_leaves_training_alone(tmp_path: Path):
     rows = read_evaluation(tmp_path / "evaluation.csv")
     assert len(episodes["l"]) >= 4
     np.testing.assert_array_equal(rows["episode"], np.arange(1, len(episodes["l"]), 2))  # after episodes 2, 4, ...
+
+
+def test_an_evaluation_file_of_before_the_correction_norms_reads(tmp_path: Path):
+    older = tmp_path / "older.csv"
+    older.write_text(",".join(EVALUATION_COLUMNS[:-1]) + "\n0,150,1.5,2.0,150,0,0.25\n")
+    rows = read_evaluation(older)
+    assert rows["intervention_rate"].tolist() == [0.25] and np.isnan(rows["correction_norm_mean"]).all()
+    broken = tmp_path / "broken.csv"
+    broken.write_text(",".join(EVALUATION_COLUMNS[1:]) + "\n150,1.5,2.0,150,0,0.25,0.1\n")
+    with pytest.raises(ValueError, match="no column 'episode'"):
+        read_evaluation(broken)
 
 
 def test_evaluation_callback_checks_its_arguments(tmp_path: Path):

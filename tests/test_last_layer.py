@@ -226,6 +226,14 @@ def test_the_last_layer_agent_executes_safe_actions_and_saves(algo: type, ball_m
     loaded = algo.load(tmp_path / "agent.zip", env=env)
     assert type(loaded.actor) is type(agent.actor)
     np.testing.assert_allclose(loaded.predict(at_face, deterministic=True)[0], action)
+    # a proposal of +1 at the upper face: counted as corrected, with the norm of how far it moved
+    with th.no_grad():
+        (agent.actor.mu if algo in (SAC, TQC) else agent.actor.mu[-2]).bias.fill_(20.0)
+    corrected, norm = correction.corrected, correction.correction_norm
+    action, _ = agent.predict(at_face, deterministic=True)
+    assert correction.corrected == corrected + 1
+    assert correction.correction_norm - norm == pytest.approx(float(np.linalg.norm(action - 1.0)), rel=1e-5)
+    assert correction.correction_norm - norm > 0.1
 
 
 def test_sacs_penalty_acts_on_the_squashed_sample(ball_model: Path):
