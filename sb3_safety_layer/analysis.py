@@ -19,9 +19,18 @@ from typing import TYPE_CHECKING, Any
 
 import gymnasium as gym
 import numpy as np
+import torch as th
+from stable_baselines3 import TD3  # DDPG is a TD3
 
 from sb3_safety_layer.envs.ball import BallEnv
+from sb3_safety_layer.experiments import METHODS
+from sb3_safety_layer.info_keys import SAFETY_CORRECTION_NORM, SAFETY_INTERVENED
+from sb3_safety_layer.model import SafetySignalModel
 from sb3_safety_layer.results import PARTIAL_SUFFIX, read_monitor, save_figure, violating_episodes
+from sb3_safety_layer.training import make_env, needs_constraint_observation
+
+#: The first reset seed of :func:`final_corrections`' episodes (far from the seeds of training and evaluation)
+FINAL_SEED = 10_000
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
@@ -434,9 +443,6 @@ def probe_agent(folder: str | Path, episodes: int = 5, coordinate: int = 1) -> s
     :return: a line of the probe: the median pre-tanh action and tanh' per action, the median Q and ∂Q/∂a, and
         the mean Q on the quartiles of ``coordinate``
     """
-    import torch as th
-    from stable_baselines3 import TD3  # DDPG is a TD3
-
     folder = Path(folder)
     agent = TD3.load(folder / "model.zip", device="cpu")
     with np.load(folder / "trajectories.npz") as data:
@@ -462,15 +468,72 @@ def probe_agent(folder: str | Path, episodes: int = 5, coordinate: int = 1) -> s
     )
 
 
+def final_corrections(folder: str | Path, episodes: int = 10, seed: int = FINAL_SEED) -> str:
+    """
+    How often and how far the safety layer moves a finished run's final agent: its deterministic episodes in the
+    run's env with the run's layer (``run.json``'s env and method, ``safety_model.pt``), as an evaluation episode runs
+    it. The paper's video shows corrections becoming rare; a share of corrected steps alone does not tell a policy the
+    layer turns from one that rides the constraints' faces, which the sizes do.
+
+    :param folder: a run's folder with a layer that kept its agent (``model.zip``: a local run, not committed)
+    :param episodes: the deterministic episodes
+    :param seed: the first episode's reset seed (each next one's is one more)
+    :return: the share of steps corrected at all, by more than 0.01 and by more than 0.1 (the norm in ``[-1, 1]^d``),
+        the mean norm, and the mean return
+    """
+    folder = Path(folder)
+    settings = json.loads((folder / "run.json").read_text())
+    method = METHODS[settings["method"]]
+    if method.mode is None:
+        raise ValueError(f"{folder} is a run without the safety layer")
+    env = make_env(
+        settings["env_id"],
+        None,
+        SafetySignalModel.load(folder / "safety_model.pt"),
+        mode=method.mode,
+        constraint_observation=needs_constraint_observation(method.learning, method.actor_penalty),
+    )
+    agent = TD3.load(folder / "model.zip", device="cpu")  # its policy unbound: the env's layer corrects, to the same point
+    norms, returns = [], []
+    for episode in range(episodes):
+        obs, _ = env.reset(seed=seed + episode)
+        done, total = False, 0.0
+        while not done:
+            obs, reward, terminated, truncated, info = env.step(agent.predict(obs, deterministic=True)[0])
+            norms.append(info[SAFETY_CORRECTION_NORM] if info[SAFETY_INTERVENED] else 0.0)
+            total += float(reward)
+            done = terminated or truncated
+        returns.append(total)
+    moved = np.array(norms)
+    return (
+        f"{100 * np.mean(moved > 0):.0f} % corrected, {100 * np.mean(moved > 0.01):.0f} % by > 0.01, "
+        f"{100 * np.mean(moved > 0.1):.0f} % by > 0.1, mean norm {moved.mean():.3f}; return {np.mean(returns):.1f}"
+    )
+
+
 def _numbers(values: np.ndarray) -> str:
     return ", ".join(f"{value:.3g}" for value in values)
 
 
-def probe_report(runs: list[RunRecord], episodes: int = 5) -> str:
-    """:return: a table of :func:`probe_agent` on the last ``episodes`` of the DDPG and TD3 runs that kept their agent"""
+def probe_report(runs: list[RunRecord], episodes: int = 5, deterministic: int = 10) -> str:
+    """
+    :return: a table of :func:`probe_agent` on the last ``episodes`` of the DDPG and TD3 runs that kept their agent,
+        and, for those with a layer (and its ``safety_model.pt``), :func:`final_corrections` of ``deterministic``
+        episodes
+    """
     kept = [r for r in runs if r.folder and (r.folder / "model.zip").is_file() and r.settings["algo"] in ("ddpg", "td3")]
-    lines = [f"The final agents on their last {episodes} training episodes' states:", "", "| method | seed | probe |"]
-    lines += ["|---|---|---|", *(f"| {run.method} | {run.seed} | {probe_agent(run.folder, episodes)} |" for run in kept)]  # type: ignore[arg-type]
+    lines = [
+        f"The final agents on their last {episodes} training episodes' states, and in {deterministic} deterministic "
+        "episodes with their layer:",
+        "",
+        "| method | seed | probe | the layer's corrections |",
+        "|---|---|---|---|",
+    ]
+    for run in kept:
+        folder: Path = run.folder  # type: ignore[assignment]
+        layered = (folder / "safety_model.pt").is_file() and run.method in METHODS and METHODS[run.method].mode is not None
+        corrections = final_corrections(folder, deterministic) if layered else "–"
+        lines.append(f"| {run.method} | {run.seed} | {probe_agent(folder, episodes)} | {corrections} |")
     return "\n".join(lines) if kept else "No run kept its agent (model.zip) to probe."
 
 

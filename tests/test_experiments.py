@@ -13,7 +13,7 @@ import torch as th
 from stable_baselines3 import DDPG
 
 import sb3_safety_layer.experiments as experiments
-from sb3_safety_layer.analysis import analyze, closest_approach, first_success, line_distances, read_run
+from sb3_safety_layer.analysis import analyze, closest_approach, final_corrections, first_success, line_distances, read_run
 from sb3_safety_layer.buffers import ExecutedActionReplayBuffer
 from sb3_safety_layer.experiments import LocalExecutor, RayExecutor, make_executor, reproduce
 from sb3_safety_layer.info_keys import MONITOR_INFO_KEYWORDS
@@ -225,6 +225,32 @@ def test_the_probe_tells_a_saturated_actor_and_its_critic(tmp_path: Path):
     assert pre_y < -7 and tanh_y < 1e-5
     assert "| no_agent |" not in report.split("The final agents")[1]  # no model.zip, no probe
     assert "pre-tanh" not in analyze(tmp_path)  # only when asked
+
+
+def _shares(line: str) -> list[float]:
+    """:return: the three shares of a :func:`final_corrections` line: corrected, by > 0.01, by > 0.1"""
+    return [float(part.split(" %")[0]) for part in line.split(", ")[:3]]
+
+
+def test_the_final_agents_corrections_tell_a_still_actor_from_a_pushing_one(tmp_path: Path):
+    method = "safety_layer_last_penalty10_nstep10"
+    reproduce("Ball1D-v0", [method], seeds=1, episodes=1, out=tmp_path)
+    folder = tmp_path / method / "seed_0"
+    agent = DDPG.load(folder / "model.zip")
+    for bias, name in ((0.0, "still"), (20.0, "pushing")):  # no thrust from the centre, or full thrust up
+        with th.no_grad():
+            agent.actor.mu[-2].weight.zero_()
+            agent.actor.mu[-2].bias.fill_(bias)
+        agent.save(folder / "model.zip")
+        shares = _shares(final_corrections(folder, episodes=2))
+        if name == "still":
+            assert shares == [0.0, 0.0, 0.0]
+        else:  # at the upper face every step pushes beyond it and is sent back
+            assert shares[0] >= shares[1] >= shares[2] > 50
+    assert "| safety_layer_last_penalty10_nstep10 | 0 |" in analyze(tmp_path, probe=True).split("deterministic")[1]
+    reproduce("Ball1D-v0", ["ddpg"], seeds=1, episodes=1, out=tmp_path)
+    with pytest.raises(ValueError, match="without the safety layer"):
+        final_corrections(tmp_path / "ddpg" / "seed_0")
 
 
 def test_the_executed_action_method_stores_the_layers_action(tmp_path: Path, monkeypatch: pytest.MonkeyPatch):
