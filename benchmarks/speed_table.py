@@ -1,7 +1,8 @@
 """
 The speed table of issue 24, every row measured in one run, with the date and the machine:
 
-- PPO on Ball-3D, 8 envs, the batched wrapper: training throughput over plain PPO's;
+- PPO on Ball-3D, 8 envs, the batched wrapper: training throughput over plain PPO's, and beside it PPO's on the
+  wrapper with the floor layer (below);
 - the batched wrapper's overhead per env step, 8 and 64 envs: wrapped minus plain ``make_vec_env("Ball3D-v0", n)``
   step time, uniform random actions (the ball reaches the faces, so many steps are corrected); beside each, its floor:
   the same wrapper doing only the work no step can skip (the input checks, the model pass, the rows' values at the
@@ -9,7 +10,8 @@ The speed table of issue 24, every row measured in one run, with the date and th
 - one Ball-3D env: the wrapped step over the bare one;
 - a correcting ``qp_correction`` over a bare ``daqp.solve`` of the same problem (medians, call by call; the worst of
   the problems of ``benchmarks/projection.py``);
-- DDPG with the paper's networks (Ball-1D): throughput with the layer over without;
+- DDPG with the paper's networks (Ball-1D): throughput with the layer over without, and the same ratio of the time
+  its gradient steps alone took (``DDPG.train``), which the layer does not touch;
 - import cycles in the package, and imports of training or pre-training modules by the per-step runtime;
 - pre-training with each paper env's defaults on one core.
 

@@ -27,13 +27,13 @@ from sb3_safety_layer.experiments import METHODS
 from sb3_safety_layer.info_keys import SAFETY_CORRECTION_NORM, SAFETY_INTERVENED
 from sb3_safety_layer.model import SafetySignalModel
 from sb3_safety_layer.results import PARTIAL_SUFFIX, read_monitor, save_figure, violating_episodes
-from sb3_safety_layer.training import make_env, needs_constraint_observation
-
-#: The first reset seed of :func:`final_corrections`' episodes (far from the seeds of training and evaluation)
-FINAL_SEED = 10_000
+from sb3_safety_layer.training import ALGOS, make_env, needs_constraint_observation
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
+
+#: The first reset seed of :func:`final_corrections`' episodes (far from the seeds of training and evaluation)
+FINAL_SEED = 10_000
 
 
 @dataclass
@@ -447,9 +447,14 @@ def probe_agent(folder: str | Path, episodes: int = 5, coordinate: int = 1) -> s
     agent = TD3.load(folder / "model.zip", device="cpu")
     with np.load(folder / "trajectories.npz") as data:
         steps = int(data["episode_lengths"][-episodes:].sum())
+        lengths = data["episode_lengths"]
         whole = data["tail_observations"] if "tail_observations" in data else data["observations"]
-        if len(whole) < steps:
-            raise ValueError(f"{folder} keeps the whole observations of fewer than the last {episodes} episodes")
+        if len(whole) < steps or whole.shape[1:] != agent.observation_space.shape:
+            kept = int(np.searchsorted(np.cumsum(lengths[::-1]), len(whole), side="right"))
+            raise ValueError(
+                f"{folder}/trajectories.npz keeps the agent's whole observations {agent.observation_space.shape} of the "
+                f"last {kept} episodes (rows of shape {whole.shape[1:]}), fewer than the {episodes} asked for"
+            )
         obs = th.as_tensor(whole[-steps:], dtype=th.float32)
     actor = agent.actor
     with th.no_grad():
@@ -483,9 +488,10 @@ def final_corrections(folder: str | Path, episodes: int = 10, seed: int = FINAL_
     """
     folder = Path(folder)
     settings = json.loads((folder / "run.json").read_text())
+    if not _has_layer(settings):
+        raise ValueError(f"{folder} is a run without the safety layer (method {settings['method']!r})")
     method = METHODS[settings["method"]]
-    if method.mode is None:
-        raise ValueError(f"{folder} is a run without the safety layer")
+    assert method.mode is not None  # _has_layer
     env = make_env(
         settings["env_id"],
         None,
@@ -493,7 +499,8 @@ def final_corrections(folder: str | Path, episodes: int = 10, seed: int = FINAL_
         mode=method.mode,
         constraint_observation=needs_constraint_observation(method.learning, method.actor_penalty),
     )
-    agent = TD3.load(folder / "model.zip", device="cpu")  # its policy unbound: the env's layer corrects, to the same point
+    # its policy unbound: the env's layer corrects the proposals, to the same point as the actor's last layer
+    agent = ALGOS[settings["algo"]].load(folder / "model.zip", device="cpu")
     norms, returns = [], []
     for episode in range(episodes):
         obs, _ = env.reset(seed=seed + episode)
@@ -504,11 +511,18 @@ def final_corrections(folder: str | Path, episodes: int = 10, seed: int = FINAL_
             total += float(reward)
             done = terminated or truncated
         returns.append(total)
+    env.close()
     moved = np.array(norms)
     return (
         f"{100 * np.mean(moved > 0):.0f} % corrected, {100 * np.mean(moved > 0.01):.0f} % by > 0.01, "
         f"{100 * np.mean(moved > 0.1):.0f} % by > 0.1, mean norm {moved.mean():.3f}; return {np.mean(returns):.1f}"
     )
+
+
+def _has_layer(settings: dict[str, Any]) -> bool:
+    """:return: whether the run of these settings (``run.json``) trained with the safety layer"""
+    method = METHODS.get(settings["method"])
+    return method is not None and method.mode is not None
 
 
 def _numbers(values: np.ndarray) -> str:
@@ -531,7 +545,7 @@ def probe_report(runs: list[RunRecord], episodes: int = 5, deterministic: int = 
     ]
     for run in kept:
         folder: Path = run.folder  # type: ignore[assignment]
-        layered = (folder / "safety_model.pt").is_file() and run.method in METHODS and METHODS[run.method].mode is not None
+        layered = (folder / "safety_model.pt").is_file() and _has_layer(run.settings)
         corrections = final_corrections(folder, deterministic) if layered else "–"
         lines.append(f"| {run.method} | {run.seed} | {probe_agent(folder, episodes)} | {corrections} |")
     return "\n".join(lines) if kept else "No run kept its agent (model.zip) to probe."
@@ -557,7 +571,8 @@ def analyze(
     :param other_targets: name -> another target position, to count the paths that would have reached it (Spaceship)
     :param also: more output folders of ``reproduce`` whose runs join those of ``out`` (the same env)
     :param methods: only the runs of these methods, or None for all
-    :param probe: also :func:`probe_agent` each DDPG or TD3 run that kept its ``model.zip``
+    :param probe: also :func:`probe_agent` each DDPG or TD3 run that kept its ``model.zip``, and
+        :func:`final_corrections` of those with the layer
     :return: the report
     """
     runs = [run for folder in (out, *also) for run in read_runs(folder) if methods is None or run.method in methods]

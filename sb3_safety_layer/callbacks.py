@@ -701,6 +701,18 @@ class EvaluationEpisodeCallback(BaseCallback):
         self.num_evaluations = state["num_evaluations"]
         self.cumulative_violations = state["cumulative_violations"]
         self._started, self._seed_at = True, self.num_evaluations
+        self._upgrade_columns()
+
+    def _upgrade_columns(self) -> None:
+        """Give a CSV written by an older version (fewer columns) today's header, its rows empty in the new columns."""
+        if not self.path.is_file():
+            return
+        with open(self.path, newline="") as file:
+            rows = list(csv.reader(file))
+        if rows and tuple(rows[0]) != EVALUATION_COLUMNS and EVALUATION_COLUMNS[: len(rows[0])] == tuple(rows[0]):
+            padding = [""] * (len(EVALUATION_COLUMNS) - len(rows[0]))
+            with open(self.path, "w", newline="") as file:
+                csv.writer(file).writerows([list(EVALUATION_COLUMNS), *(row + padding for row in rows[1:])])
 
     def _write(self, row: Iterable[Any], mode: str = "a") -> None:
         """
@@ -737,9 +749,9 @@ class TrajectoryRecorder(BaseCallback):
     ) -> None:
         super().__init__(verbose)
         if columns is not None and columns < 1:
-            raise ValueError(f"columns must be None or >= 1, got {columns}")
+            raise ValueError(f"expected columns to be None or >= 1, got {columns!r}")
         if full_episodes < 0:
-            raise ValueError(f"full_episodes must be >= 0, got {full_episodes}")
+            raise ValueError(f"expected full_episodes >= 0, got {full_episodes!r}")
         self.path = path
         self.columns = columns
         self.full_episodes = full_episodes
@@ -797,7 +809,10 @@ def write_trajectories(
     step), ``episode_lengths`` (int per episode), ``final_observations`` (``dtype``, one row per episode, the first
     ``columns`` values) and, if ``full_episodes > 0``, ``tail_observations`` (float32, the whole observations of the
     last ``full_episodes`` episodes' steps). A 1000-episode Ball-3D run as reproduce keeps it (9 of 15 values, float16,
-    10 whole episodes) takes 4.9 MB, all of it as float32 16.5 MB.
+    10 whole episodes) takes 4.9 MB, all of it as float32 16.5 MB. float16 keeps about three significant digits: a
+    position near 2 (the Corridor's target height) to within 0.001, 2 % of the target's radius, so a path that passes
+    the target by a hair may count either way in the analyses of the paths; the returns in ``monitor.csv`` say which
+    episodes reached it.
 
     :param path: the ``.npz`` file
     :param episodes: per episode its observations ``(n, dim)``, corrected flags ``(n,)``, correction norms ``(n,)``

@@ -441,9 +441,10 @@ def train_agent(
     if max_episodes is not None:
         callbacks.append(StopTrainingOnMaxEpisodes(max_episodes - progress_so_far["episodes"]))
     if record_trajectories:
+        inner = env.env if isinstance(env, ConstraintObservationWrapper) else None  # its observation, without c(s)
         stateful["trajectories"] = TrajectoryRecorder(
             str(out / "trajectories.npz"),
-            columns=int(np.prod(env.unwrapped.observation_space.shape)),  # type: ignore[arg-type]  # not c(s)
+            columns=None if inner is None else int(np.prod(inner.observation_space.shape)),  # type: ignore[arg-type]
             full_episodes=TRAJECTORY_FULL_EPISODES,
             dtype=np.float16,
         )

@@ -560,6 +560,19 @@ def test_an_evaluation_file_of_before_the_correction_norms_reads(tmp_path: Path)
         read_evaluation(broken)
 
 
+def test_a_resumed_evaluation_file_of_before_the_correction_norms_gets_the_new_header(tmp_path: Path):
+    path = tmp_path / "evaluation.csv"
+    path.write_text(",".join(EVALUATION_COLUMNS[:-1]) + "\n0,150,1.5,2.0,150,0,0.25\n")
+    callback = EvaluationEpisodeCallback(gym.make(ENV_ID), path, seed=0)
+    callback.set_state({"training_episodes": 1, "num_evaluations": 1, "cumulative_violations": 0})
+    assert path.read_text().splitlines() == [",".join(EVALUATION_COLUMNS), "0,150,1.5,2.0,150,0,0.25,"]
+    agent = TD3("MlpPolicy", monitored_vec_env(tmp_path / "monitor", n_envs=1, seed=0), learning_starts=10**6, seed=3)
+    agent.learn(700, callback=callback)
+    rows = read_evaluation(path)
+    assert len(rows["episode"]) >= 2 and np.isnan(rows["correction_norm_mean"][0])
+    assert np.isnan(rows["correction_norm_mean"][1:]).all() and np.isnan(rows["intervention_rate"][1:]).all()  # no layer
+
+
 def test_evaluation_callback_checks_its_arguments(tmp_path: Path):
     path = tmp_path / "evaluation.csv"
     with pytest.raises(TypeError, match="not a VecEnv"):

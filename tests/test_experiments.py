@@ -236,6 +236,10 @@ def test_the_final_agents_corrections_tell_a_still_actor_from_a_pushing_one(tmp_
     method = "safety_layer_last_penalty10_nstep10"
     reproduce("Ball1D-v0", [method], seeds=1, episodes=1, out=tmp_path)
     folder = tmp_path / method / "seed_0"
+    with np.load(folder / "trajectories.npz") as data:  # the env's 3 values, float16; the agent's 3 + 2 c(s) at the end
+        assert data["observations"].shape[1] == 3 and data["tail_observations"].shape[1] == 5
+    norms = read_evaluation(folder / "evaluation.csv")["correction_norm_mean"]
+    assert len(norms) == 1 and np.isfinite(norms).all() and norms.min() >= 0
     agent = DDPG.load(folder / "model.zip")
     for bias, name in ((0.0, "still"), (20.0, "pushing")):  # no thrust from the centre, or full thrust up
         with th.no_grad():
@@ -247,8 +251,9 @@ def test_the_final_agents_corrections_tell_a_still_actor_from_a_pushing_one(tmp_
             assert shares == [0.0, 0.0, 0.0]
         else:  # at the upper face every step pushes beyond it and is sent back
             assert shares[0] >= shares[1] >= shares[2] > 50
-    assert "| safety_layer_last_penalty10_nstep10 | 0 |" in analyze(tmp_path, probe=True).split("deterministic")[1]
     reproduce("Ball1D-v0", ["ddpg"], seeds=1, episodes=1, out=tmp_path)
+    rows = {row.split(" | ")[0]: row for row in analyze(tmp_path, probe=True).split("deterministic")[1].splitlines()}
+    assert "% by > 0.1" in rows[f"| {method}"] and rows["| ddpg"].endswith("| – |")
     with pytest.raises(ValueError, match="without the safety layer"):
         final_corrections(tmp_path / "ddpg" / "seed_0")
 
