@@ -106,6 +106,10 @@ class PaperDDPGPolicy(TD3Policy):
         2016; Ball et al. 2023 use it against the critic's extrapolation): the features keep one norm however far an
         observation lies from the data, so Q cannot grow without bound along an unbounded coordinate (the Corridor's y)
     :param n_critics: number of critics (DDPG: 1)
+    :param final_layer_init: draw the weights and biases of the actor's and the critics' last linear layers from
+        ``U[-final_layer_init, final_layer_init]`` (Lillicrap et al. 2016, DDPG: 3e-3, "to ensure the initial outputs
+        for the policy and value estimates were near zero"); None keeps torch's default (``U[±1/sqrt(fan_in)]``:
+        ±0.1 for the actor's 100 units, so the initial policy pushes each state its own way)
     :param flush_denormal: call ``torch.set_flush_denormal(True)`` and ``torch.set_num_threads(1)``, process-wide
         settings. Under the critic's weight decay the weights of dead units, Adam's moments and the products of the
         backward pass become subnormal floats after ~1500 steps, and each DDPG step became ~20x slower on CPU
@@ -126,11 +130,15 @@ class PaperDDPGPolicy(TD3Policy):
         decoupled_weight_decay: bool = False,
         critic_layer_norm: bool = False,
         n_critics: int = 1,
+        final_layer_init: float | None = None,
         flush_denormal: bool = True,
         **kwargs: Any,
     ):
         if critic_weight_decay < 0:
             raise ValueError(f"critic_weight_decay must be >= 0, got {critic_weight_decay}")
+        if final_layer_init is not None and not (final_layer_init > 0 and np.isfinite(final_layer_init)):
+            raise ValueError(f"expected final_layer_init to be None or a finite number > 0, got {final_layer_init!r}")
+        self.final_layer_init = final_layer_init
         self.flush_denormal = flush_denormal
         if flush_denormal:
             # Subnormal floats made each step ~20x slower after ~1500 steps: flush them to zero, on the one thread
@@ -146,6 +154,14 @@ class PaperDDPGPolicy(TD3Policy):
 
     def _build(self, lr_schedule: Callable[[float], float]) -> None:
         super()._build(lr_schedule)
+        if self.final_layer_init is not None:
+            with th.no_grad():
+                for net in (self.actor.mu, *self.critic.q_networks):
+                    last = [m for m in net.modules() if isinstance(m, th.nn.Linear)][-1]
+                    for parameter in (last.weight, last.bias):
+                        parameter.uniform_(-self.final_layer_init, self.final_layer_init)
+            self.actor_target.load_state_dict(self.actor.state_dict())
+            self.critic_target.load_state_dict(self.critic.state_dict())
         kwargs = {key: value for key, value in self.optimizer_kwargs.items() if key != "weight_decay"}
         self.actor.optimizer = ScaledLrAdam(self.actor.parameters(), lr_scale=self.actor_lr_scale, lr=lr_schedule(1), **kwargs)
         critic_optimizer = th.optim.AdamW if self.decoupled_weight_decay else th.optim.Adam
@@ -168,6 +184,7 @@ class PaperDDPGPolicy(TD3Policy):
             critic_weight_decay=self.critic_weight_decay,
             decoupled_weight_decay=self.decoupled_weight_decay,
             critic_layer_norm=self.critic_layer_norm,
+            final_layer_init=self.final_layer_init,
             flush_denormal=self.flush_denormal,
         )
         return data

@@ -53,8 +53,9 @@ TRAJECTORY_FULL_EPISODES = 10
 #: :class:`~sb3_safety_layer.policies.PaperDDPGPolicy`'s ``critic_weight_decay`` (paper: 0.01), ``decoupled_weight_decay``
 #: (AdamW) and ``critic_layer_norm``; ``n_steps``, the critic's target an n-step return (paper: 1; SB3's
 #: ``NStepReplayBuffer``, or :class:`ExecutedActionNStepReplayBuffer` for the critic on the executed action); and
-#: ``tau``, the target networks' update rate (paper: 0.001; SB3's default 0.005)
-CRITIC_OPTIONS = ("critic_weight_decay", "decoupled_weight_decay", "critic_layer_norm", "n_steps", "tau")
+#: ``tau``, the target networks' update rate (paper: 0.001; SB3's default 0.005); and ``final_layer_init``, the range of
+#: the actor's and the critics' last layers at the start (Lillicrap et al. 2016: 3e-3; torch's default: None)
+CRITIC_OPTIONS = ("critic_weight_decay", "decoupled_weight_decay", "critic_layer_norm", "n_steps", "tau", "final_layer_init")
 
 
 def make_env(

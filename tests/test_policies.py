@@ -72,6 +72,28 @@ def test_saved_model_keeps_policy_settings(tmp_path):
     np.testing.assert_allclose(loaded.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0])
 
 
+def test_the_final_layers_start_near_zero_when_asked():
+    def last_layers(policy: PaperDDPGPolicy) -> list[th.nn.Linear]:
+        nets = (policy.actor.mu, policy.actor_target.mu, *policy.critic.q_networks, *policy.critic_target.q_networks)
+        return [[m for m in net if isinstance(m, th.nn.Linear)][-1] for net in nets]
+
+    torch_default = DDPG(env=gym.make("Ball3D-v0"), seed=0, **paper_ddpg_kwargs(3)).policy
+    kwargs = dict(paper_ddpg_kwargs(3), policy_kwargs={"final_layer_init": 3e-3, "n_critics": 2})
+    lillicrap = DDPG(env=gym.make("Ball3D-v0"), seed=0, **kwargs).policy
+    assert max(layer.weight.abs().max().item() for layer in last_layers(torch_default)) > 0.05  # U[±1/sqrt(fan_in)]
+    for layer in last_layers(lillicrap):
+        assert max(layer.weight.abs().max().item(), layer.bias.abs().max().item()) <= 3e-3
+        assert layer.weight.abs().max().item() > 1e-3  # drawn over the range, not zeroed
+    actor, target = last_layers(lillicrap)[:2]
+    assert th.equal(actor.weight, target.weight)  # the target networks start as the networks
+    obs = th.as_tensor(gym.make("Ball3D-v0").observation_space.sample()[None])
+    assert lillicrap.actor(obs).abs().max().item() < 0.05  # the initial policy: near zero
+    hidden = next(m for m in lillicrap.actor.mu if isinstance(m, th.nn.Linear))
+    assert hidden.weight.abs().max().item() > 0.05  # the hidden layers keep torch's default
+    with pytest.raises(ValueError, match="final_layer_init"):
+        DDPG(PaperDDPGPolicy, gym.make("Ball1D-v0"), policy_kwargs={"final_layer_init": 0.0})
+
+
 def test_bad_values_raise():
     with pytest.raises(ValueError, match="lr_scale"):
         ScaledLrAdam([th.nn.Parameter(th.zeros(1))], lr_scale=0.0)
