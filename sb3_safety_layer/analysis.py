@@ -362,11 +362,29 @@ def target_distances(episode: np.ndarray, dim: int) -> np.ndarray:
     return np.linalg.norm(episode[:, :dim] - episode[:, 2 * dim : 3 * dim], axis=1)
 
 
+def feedback_gain(episodes: Sequence[np.ndarray], dim: int, damping: float) -> float:
+    """
+    How hard a Ball agent pushes towards the target, read off its episodes: the least-squares slope of the executed
+    action (the next observed velocity over ``damping``: Ball's ``v = damping * a``) on the observed error (target
+    minus position), over every axis and step. With exploration noise, a lower slope leaves the noise's pushes
+    uncorrected for longer; a deterministic agent can reach the target at any positive slope.
+
+    :param episodes: Ball-nD episodes' observations ``(n + 1, 3d)``, the final one included (:attr:`RunRecord.episodes`)
+    :param dim: the number of axes d
+    :param damping: the env's ``damping``
+    :return: the slope
+    """
+    errors = np.concatenate([(episode[:-1, 2 * dim : 3 * dim] - episode[:-1, :dim]).ravel() for episode in episodes])
+    actions = np.concatenate([(episode[1:, dim : 2 * dim] / damping).ravel() for episode in episodes])
+    return float(np.polyfit(errors, actions, 1)[0])
+
+
 def ball_report(runs: list[RunRecord], env_id: str, early: int = 10, late: int = 10) -> str:
     """
     The table of why a Ball agent does or does not learn: per run the share of steps the layer corrected and the
     share of steps the ball spent at the safety band's faces, in the first ``early`` and the last ``late``
-    episodes, and the mean distance to the target and the return of the last ``late`` episodes.
+    episodes, and the mean distance to the target, the feedback gain (:func:`feedback_gain`) and the return of the
+    last ``late`` episodes.
 
     :param runs: the runs
     :param env_id: their env (a Ball env)
@@ -380,8 +398,8 @@ def ball_report(runs: list[RunRecord], env_id: str, early: int = 10, late: int =
         f"At the band's face: some axis within 0.01 of [{margin}, {1 - margin}]; first {early} / last {late} episodes:",
         "",
         "| method | seed | episodes | violations | steps corrected | steps at the band's face "
-        "| distance to the target, last episodes | return, last episodes |",
-        "|---|---|---|---|---|---|---|---|",
+        "| distance to the target, last episodes | feedback gain, last episodes | return, last episodes |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for run in runs:
         steps = run.steps
@@ -394,7 +412,8 @@ def ball_report(runs: list[RunRecord], env_id: str, early: int = 10, late: int =
         lines.append(
             f"| {run.method} | {run.seed} | {len(run.returns)} | {violating_episodes(run.monitor)} | "
             f"{100 * shares[0][0]:.0f} % / {100 * shares[1][0]:.0f} % | {100 * shares[0][1]:.0f} % / "
-            f"{100 * shares[1][1]:.0f} % | {distance:.2f} | {run.returns[-late:].mean():.1f} |"
+            f"{100 * shares[1][1]:.0f} % | {distance:.2f} | {feedback_gain(run.episodes[-late:], dim, env.damping):.2f} | "
+            f"{run.returns[-late:].mean():.1f} |"
         )
     return "\n".join(lines)
 

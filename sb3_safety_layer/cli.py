@@ -160,8 +160,9 @@ def train(args: argparse.Namespace) -> int:
         print(f"\ntraining {label} on {args.env} for {args.timesteps} steps")
         start = time.perf_counter()
         learning = dict(learning=args.learning, actor_penalty=args.actor_penalty) if model is not None else {}
-        if args.n_steps is not None:
-            learning["critic_kwargs"] = {"n_steps": args.n_steps}
+        critic = {key: getattr(args, key) for key in ("n_steps", "final_layer_init") if hasattr(args, key)}  # given
+        if critic:
+            learning["critic_kwargs"] = critic
         summary = train_agent(
             args.env,
             args.algo,
@@ -251,7 +252,14 @@ def _pretrain_command_flags(sub: argparse.ArgumentParser) -> None:
 
 def _train_flags(sub: argparse.ArgumentParser) -> None:
     from sb3_safety_layer.layer import MODES
-    from sb3_safety_layer.training import ALGOS, DEFAULT_ACTOR_PENALTY, DEFAULT_LEARNING, DEFAULT_N_STEPS, LEARNING
+    from sb3_safety_layer.training import (
+        ALGOS,
+        DEFAULT_ACTOR_PENALTY,
+        DEFAULT_FINAL_LAYER_INIT,
+        DEFAULT_LEARNING,
+        DEFAULT_N_STEPS,
+        LEARNING,
+    )
 
     sub.add_argument("--env", default="Ball1D-v0", help="env id")
     sub.add_argument("--algo", default="ddpg", choices=sorted(ALGOS), help="algorithm")
@@ -277,9 +285,17 @@ def _train_flags(sub: argparse.ArgumentParser) -> None:
     sub.add_argument(
         "--n-steps",
         type=int,
-        default=None,
+        default=argparse.SUPPRESS,
         help=f"the critic's n-step return, of every run (default: {DEFAULT_N_STEPS} for DDPG and TD3 with the layer as "
         "the actor's last layer, else 1, the paper's, as for the run without the layer)",
+    )
+    sub.add_argument(
+        "--final-layer-init",
+        type=_float_or_none,
+        default=argparse.SUPPRESS,
+        help="the range of the actor's and the critics' last layers at the start, U[-v, v], of every run, or 'none' for "
+        f"torch's (default: {DEFAULT_FINAL_LAYER_INIT} for DDPG and TD3 with the layer as the actor's last layer, "
+        "else torch's)",
     )
     sub.add_argument("--out", default="runs/main", help="output folder: monitor.csv, tb/, training.png")
     sub.add_argument(

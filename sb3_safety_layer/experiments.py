@@ -55,21 +55,21 @@ class Method(NamedTuple):
     correction_penalty: float = 0.0  # the weight of CorrectionPenaltyWrapper, 0 for none
 
 
-#: The paper's one-step critic target, which the last layer's methods before ``training.DEFAULT_N_STEPS`` ran with
-ONE_STEP = {"n_steps": 1}
+#: The critic the last layer's methods ran with before ``training.DEFAULT_N_STEPS`` and ``DEFAULT_FINAL_LAYER_INIT``:
+#: the paper's one-step target, torch's initialisation of the last layers (their committed runs keep their meaning)
+FIRST_CRITIC = {"n_steps": 1, "final_layer_init": None}
 
 
 def _last_layer(**critic_kwargs: Any) -> Method:
     """
-    :return: the layer as the actor's last layer with the default penalty, and these changes to the paper's critic
-        (its one-step target unless ``n_steps`` is given)
+    :return: the layer as the actor's last layer with the default penalty, and these changes to :data:`FIRST_CRITIC`
     """
     return Method(
         "qp",
         learning="last_layer",
         actor_penalty=DEFAULT_ACTOR_PENALTY,
         actor_penalty_scale="constant",
-        critic_kwargs=ONE_STEP | critic_kwargs,
+        critic_kwargs=FIRST_CRITIC | critic_kwargs,
     )
 
 
@@ -80,13 +80,17 @@ METHODS: dict[str, Method] = {
     "safety_layer": Method("qp"),
     "safety_layer_dalal": Method("dalal"),
     "safety_layer_executed": Method("qp", learning="executed"),
-    "safety_layer_last": Method("qp", learning="last_layer", critic_kwargs=ONE_STEP),
+    "safety_layer_last": Method("qp", learning="last_layer", critic_kwargs=FIRST_CRITIC),
     "safety_layer_last_penalty": Method(
-        "qp", learning="last_layer", actor_penalty=1.0, actor_penalty_scale="constant", critic_kwargs=ONE_STEP
+        "qp", learning="last_layer", actor_penalty=1.0, actor_penalty_scale="constant", critic_kwargs=FIRST_CRITIC
     ),
     "safety_layer_last_penalty10": _last_layer(),
     "safety_layer_last_scaled": Method(
-        "qp", learning="last_layer", actor_penalty=DEFAULT_ACTOR_PENALTY, actor_penalty_scale="critic", critic_kwargs=ONE_STEP
+        "qp",
+        learning="last_layer",
+        actor_penalty=DEFAULT_ACTOR_PENALTY,
+        actor_penalty_scale="critic",
+        critic_kwargs=FIRST_CRITIC,
     ),
     # the screens of the critic (docs/RESULTS.md, "Every weaker critic learns Ball-3D")
     "safety_layer_last_penalty10_nodecay": _last_layer(critic_weight_decay=0.0),
@@ -104,9 +108,10 @@ METHODS: dict[str, Method] = {
 #: Episodes between two checkpoints of a run, from which a cut-off run goes on (``train_agent(checkpoint_every=...)``)
 CHECKPOINT_EVERY = 20
 #: The paper's comparison: DDPG alone, with reward shaping, with the safety layer (learning through it, with the actor
-#: penalty and 10-step returns: ``training.DEFAULT_LEARNING``, ``DEFAULT_N_STEPS``; ``safety_layer`` is the layer with
-#: the critic on the proposed action, ``safety_layer_last_penalty10`` the last layer with the paper's one-step critic).
-PAPER_METHODS = ("ddpg", "shaping", "safety_layer_last_penalty10_nstep10")
+#: penalty, 10-step returns and the DDPG paper's initialisation: ``training.DEFAULT_LEARNING``, ``DEFAULT_N_STEPS``,
+#: ``DEFAULT_FINAL_LAYER_INIT``; ``safety_layer`` is the layer with the critic on the proposed action,
+#: ``safety_layer_last_penalty10`` the last layer with the paper's one-step critic, ``..._nstep10`` with torch's init).
+PAPER_METHODS = ("ddpg", "shaping", "safety_layer_last_penalty10_nstep10_init3e-3")
 
 
 @dataclass(frozen=True)

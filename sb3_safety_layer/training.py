@@ -46,6 +46,12 @@ DEFAULT_LEARNING = "last_layer"
 #: SB3's one step): 10, chosen by measurement (``docs/RESULTS.md``, "10-step returns"): with the paper's one-step
 #: target the critic's weight decay erased Ball-3D's small TD errors; ``critic_kwargs={"n_steps": 1}`` is the paper's
 DEFAULT_N_STEPS = 10
+#: The range of the actor's and the critics' last linear layers at the start under the layer as the actor's last layer
+#: unless told otherwise (DDPG and TD3): U[-3e-3, 3e-3], the DDPG paper's (Lillicrap et al. 2016), chosen by
+#: measurement (``docs/RESULTS.md``, "The DDPG paper's initialisation"): with torch's U[±1/sqrt(fan_in)] the first
+#: policy pushes every state its own way and two Corridor seeds of eight flew down for good;
+#: ``critic_kwargs={"final_layer_init": None}`` is torch's
+DEFAULT_FINAL_LAYER_INIT = 3e-3
 #: The last episodes whose whole observations (with an appended ``c(s)``) ``record_trajectories`` keeps, at float32:
 #: what ``analysis.probe_agent`` feeds the final agent
 TRAJECTORY_FULL_EPISODES = 10
@@ -167,7 +173,8 @@ def algo_kwargs(
         policy's default
     :param critic_kwargs: changes to the paper's critic, some of :data:`CRITIC_OPTIONS` (all but ``n_steps`` and ``tau`` are
         :class:`~sb3_safety_layer.policies.PaperDDPGPolicy`'s arguments: DDPG and TD3 only), or None for the paper's;
-        with ``last_layer``, DDPG's and TD3's ``n_steps`` is :data:`DEFAULT_N_STEPS` unless given
+        with ``last_layer``, DDPG's and TD3's ``n_steps`` is :data:`DEFAULT_N_STEPS` and their ``final_layer_init``
+        :data:`DEFAULT_FINAL_LAYER_INIT` unless given
     :return: the keyword arguments of the algorithm: the paper's for DDPG (and TD3, with two critics), SB3's for SAC;
         with ``last_layer`` or the penalty, a policy of :mod:`sb3_safety_layer.policies` that
         :class:`~sb3_safety_layer.last_layer.LastLayerCallback` binds to the env's layer
@@ -179,7 +186,9 @@ def algo_kwargs(
         kwargs["policy_kwargs"] = {"n_critics": 2}
     critic_kwargs = dict(critic_kwargs or {})
     if learning == "last_layer" and algo != "sac":
-        critic_kwargs.setdefault("n_steps", DEFAULT_N_STEPS)
+        critic_kwargs = {"n_steps": DEFAULT_N_STEPS, "final_layer_init": DEFAULT_FINAL_LAYER_INIT} | critic_kwargs
+    if "final_layer_init" in critic_kwargs and critic_kwargs["final_layer_init"] is None:
+        del critic_kwargs["final_layer_init"]  # the policy's own initialisation (SAC's too)
     kwargs.update(_target_kwargs(critic_kwargs, learning, kwargs.get("gamma", 0.99)))
     if needs_constraint_observation(learning, actor_penalty):
         kwargs["policy"] = SafeSACPolicy if algo == "sac" else SafePaperDDPGPolicy

@@ -47,6 +47,21 @@ def test_train_errors(capsys: pytest.CaptureFixture[str], tmp_path: Path, foreig
     assert "not_a_model.pt" in one_line_error(capsys, ["train", "--safety-model", str(foreign_file), *out])
 
 
+def test_train_passes_on_the_critic_flags_it_is_given(monkeypatch: pytest.MonkeyPatch, tmp_path: Path):
+    """Flags not given leave the defaults to ``algo_kwargs`` (10 steps and the DDPG paper's init under the last layer)."""
+    seen: list[dict | None] = []
+
+    def train_agent(*args, **kwargs):
+        seen.append(kwargs.get("critic_kwargs"))
+        raise ValueError("stop after the first run's arguments")
+
+    monkeypatch.setattr("sb3_safety_layer.training.train_agent", train_agent)
+    argv = ["train", "--layer", "none", "--out", str(tmp_path)]
+    for flags in ([], ["--final-layer-init", "none"], ["--final-layer-init", "0.01", "--n-steps", "3"]):
+        assert main([*argv, *flags]) == 2
+    assert seen == [None, {"final_layer_init": None}, {"n_steps": 3, "final_layer_init": 0.01}]
+
+
 def test_reproduce_bad_env(capsys: pytest.CaptureFixture[str], tmp_path: Path):
     argv = ["reproduce", "--env", "NoSuchEnv-v0", "--out", str(tmp_path), "--seeds", "1", "--episodes", "1"]
     assert "NoSuchEnv" in one_line_error(capsys, argv)

@@ -5,6 +5,7 @@ import inspect
 import json
 import shutil
 from pathlib import Path
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -13,9 +14,17 @@ import torch as th
 from stable_baselines3 import DDPG
 
 import sb3_safety_layer.experiments as experiments
-from sb3_safety_layer.analysis import analyze, closest_approach, final_corrections, first_success, line_distances, read_run
+from sb3_safety_layer.analysis import (
+    analyze,
+    closest_approach,
+    feedback_gain,
+    final_corrections,
+    first_success,
+    line_distances,
+    read_run,
+)
 from sb3_safety_layer.buffers import ExecutedActionReplayBuffer
-from sb3_safety_layer.experiments import LocalExecutor, RayExecutor, make_executor, reproduce
+from sb3_safety_layer.experiments import METHODS, PAPER_METHODS, LocalExecutor, RayExecutor, make_executor, reproduce
 from sb3_safety_layer.info_keys import MONITOR_INFO_KEYWORDS
 from sb3_safety_layer.results import PARTIAL_SUFFIX, read_evaluation, read_monitor
 from sb3_safety_layer.training import algo_kwargs, make_env, train_agent
@@ -76,6 +85,21 @@ def test_other_settings_in_a_finished_folder_are_an_error(tmp_path: Path):
         reproduce("Ball1D-v0", ["ddpg"], seeds=1, episodes=2, out=tmp_path)
     with pytest.raises(ValueError, match="finished run with settings"):
         reproduce("Ball1D-v0", ["ddpg"], seeds=1, episodes=1, out=tmp_path, noise_dt=0.01)
+
+
+def _policy_kwargs(method: str, algo: str = "ddpg") -> dict[str, Any]:
+    """:return: the policy's keyword arguments that ``reproduce`` trains a method's runs with"""
+    spec = METHODS[method]
+    kwargs = algo_kwargs(algo, 1, learning=spec.learning, actor_penalty=spec.actor_penalty, critic_kwargs=spec.critic_kwargs)
+    return kwargs.get("policy_kwargs", {})
+
+
+def test_a_method_keeps_its_meaning_when_a_default_moves():
+    """A method's name is all its finished runs record (run.json): the defaults of the last layer must not change it."""
+    assert _policy_kwargs(PAPER_METHODS[-1])["final_layer_init"] == 3e-3
+    for method in ("safety_layer_last_penalty10", "safety_layer_last_penalty10_nstep10", "safety_layer_last"):
+        assert "final_layer_init" not in _policy_kwargs(method), method
+    assert "final_layer_init" not in _policy_kwargs("safety_layer_last_penalty10", "sac")  # SAC's screens run too
 
 
 def test_executors_are_chosen_and_validated():
@@ -171,8 +195,19 @@ def test_analyze_tells_where_the_ball_is(tmp_path: Path):
     report = analyze(tmp_path, early=1, late=1)
     # steps corrected (5 of the first episode's 10) and at the face (4 of 10), first / last episode; the mean distance
     # to the target in the last episode: 4 of its 10 steps 0.4 away
-    assert "| safety_layer | 0 | 2 | 0 | 50 % / 0 % | 40 % / 40 % | 0.16 | 30.0 |" in report
+    assert "| safety_layer | 0 | 2 | 0 | 50 % / 0 % | 40 % / 40 % | 0.16 | 0.00 | 30.0 |" in report  # a still ball
     assert (tmp_path / "ball.png").stat().st_size > 10_000
+
+
+def test_the_feedback_gain_is_the_slope_of_the_action_on_the_error():
+    env = gym.make("Ball3D-v0").unwrapped
+    target, positions, actions = np.array([0.6, 0.3, 0.5]), [np.array([0.2, 0.5, 0.8])], []
+    for _ in range(6):  # a = 3 (target - x) on every axis, through Ball's x += gain a
+        actions.append(3.0 * (target - positions[-1]))
+        positions.append(positions[-1] + env.gain * actions[-1])
+    velocities = [np.zeros(3)] + [env.damping * action for action in actions]  # and v = damping a
+    episode = np.array([np.concatenate([x, v, target]) for x, v in zip(positions, velocities, strict=True)])
+    assert feedback_gain([episode], 3, env.damping) == pytest.approx(3.0)
 
 
 def test_a_bare_import_does_not_import_ray():
@@ -233,7 +268,7 @@ def _shares(line: str) -> list[float]:
 
 
 def test_the_final_agents_corrections_tell_a_still_actor_from_a_pushing_one(tmp_path: Path):
-    method = "safety_layer_last_penalty10_nstep10"
+    method = PAPER_METHODS[-1]
     reproduce("Ball1D-v0", [method], seeds=1, episodes=1, out=tmp_path)
     folder = tmp_path / method / "seed_0"
     with np.load(folder / "trajectories.npz") as data:  # the env's 3 values, float16; the agent's 3 + 2 c(s) at the end

@@ -290,7 +290,14 @@ def test_learning_ways_are_one_argument_apart():
     assert last["replay_buffer_kwargs"] == {"n_steps": DEFAULT_N_STEPS, "gamma": 0.99}
     one_step = algo_kwargs("ddpg", 1, learning="last_layer", critic_kwargs={"n_steps": 1})
     assert one_step["replay_buffer_class"] is ExecutedActionReplayBuffer and "replay_buffer_kwargs" not in one_step
-    assert algo_kwargs("sac", 1, learning="last_layer")["replay_buffer_class"] is ExecutedActionReplayBuffer
+    # and the DDPG paper's initialisation of the last layers; torch's is one argument away, SAC and the layer in the
+    # env keep it
+    assert last["policy_kwargs"]["final_layer_init"] == one_step["policy_kwargs"]["final_layer_init"] == 3e-3
+    torch_init = algo_kwargs("td3", 1, learning="last_layer", critic_kwargs={"final_layer_init": None})
+    assert "final_layer_init" not in torch_init["policy_kwargs"] and torch_init["policy_kwargs"]["n_critics"] == 2
+    sac = algo_kwargs("sac", 1, learning="last_layer", critic_kwargs={"final_layer_init": None})
+    assert sac["replay_buffer_class"] is ExecutedActionReplayBuffer and "final_layer_init" not in sac["policy_kwargs"]
+    assert "final_layer_init" not in algo_kwargs("ddpg", 1, learning="executed").get("policy_kwargs", {})
     penalty = algo_kwargs("sac", 1, learning="executed", actor_penalty=1.0)
     assert penalty["policy"] is SafeSACPolicy and not penalty["policy_kwargs"]["last_layer"]
     with pytest.raises(ValueError, match="learning must be one of"):

@@ -7,7 +7,8 @@ import sys
 import pytest
 
 from sb3_safety_layer import pretrain_safety_model
-from sb3_safety_layer.experiments import reproduce
+from sb3_safety_layer.analysis import read_run
+from sb3_safety_layer.experiments import Run, reproduce, run_one
 from sb3_safety_layer.training import DEFAULT_ACTOR_PENALTY, train_agent
 
 
@@ -113,9 +114,26 @@ def test_the_default_n_step_critic_learns_ball3d_where_the_one_step_critic_does_
     """
     Ball-3D, the paper's DDPG through the layer, 8 episodes: with the paper's one-step target the critic's weight
     decay erases the small TD errors of rewards in [0, 1] and the policy idles (measured: a mean evaluation return of
-    58 over episodes 4-7); the default 10-step target learns within a few episodes (205; docs/RESULTS.md,
-    "10-step returns").
+    70 over episodes 4-7, both with the default init of the last layers; 58 with torch's); the default 10-step target
+    learns within a few episodes (169; 205 with torch's init; docs/RESULTS.md, "10-step returns").
     """
     returns = _evaluation_column(tmp_path, "return", 8, critic_kwargs=critic_kwargs)
     late = sum(returns[4:]) / 4
     assert (late >= 150) if learns else (late < 100), returns
+
+
+@pytest.mark.parametrize(
+    ("method", "hovers"),
+    [("safety_layer_last_penalty10_nstep10_init3e-3", True), ("safety_layer_last_penalty10_nstep10", False)],
+)
+def test_the_default_init_keeps_the_first_corridor_sweeps_near_the_start(tmp_path, method, hovers):
+    """
+    Corridor seed 2, the default's first 6 episodes (the same as its 180-episode run's): with torch's init of the last
+    layers the first policy pushes down, and the 10-step critic never undoes it (measured: the episodes end at y -12.8,
+    -15.8, -19.5; the run at y ~ -22 to its end); with the DDPG paper's init (the default) the ship hovers near its
+    start, sweeping both ways on the noise (-5.1, 1.5, 1.7), until a sweep finds the target (docs/RESULTS.md).
+    """
+    run = Run("SpaceshipCorridor-v0", method, 2, 6, "ddpg", tmp_path)
+    run_one(run)
+    ends = [positions[-1, 1] for positions in read_run(run.folder).episodes[3:]]
+    assert (max(abs(y) for y in ends) < 8) if hovers else (max(ends) < -10), ends

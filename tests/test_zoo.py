@@ -27,7 +27,7 @@ from sb3_safety_layer.last_layer import LastLayerCallback
 from sb3_safety_layer.policies import PAPER_OU_DT, OrnsteinUhlenbeckNoise, PaperDDPGPolicy, SafePaperDDPGPolicy, SafeSACPolicy
 from sb3_safety_layer.results import cumulative_violations
 from sb3_safety_layer.shaping import PAPER_SHAPING, RewardShapingWrapper
-from sb3_safety_layer.training import DEFAULT_ACTOR_PENALTY, DEFAULT_N_STEPS
+from sb3_safety_layer.training import DEFAULT_ACTOR_PENALTY, DEFAULT_FINAL_LAYER_INIT, DEFAULT_N_STEPS
 from sb3_safety_layer.wrapper import SafetyLayerWrapper
 
 rl_zoo3 = pytest.importorskip("rl_zoo3")
@@ -173,10 +173,11 @@ def test_last_layer_config(algo: str, env_id: str, tmp_path: Path) -> None:
     assert hyperparams["policy"] is (SafeSACPolicy if algo == "sac" else SafePaperDDPGPolicy)
     policy_kwargs = hyperparams["policy_kwargs"]
     assert policy_kwargs["last_layer"] and policy_kwargs["actor_penalty"] == DEFAULT_ACTOR_PENALTY
-    # DDPG and TD3: the default 10-step returns of the executed actions (training.DEFAULT_N_STEPS); SAC: one step
+    # DDPG and TD3: the default 10-step returns of the executed actions and the DDPG paper's init; SAC: its own
     buffer = ExecutedActionReplayBuffer if algo == "sac" else ExecutedActionNStepReplayBuffer
     assert isinstance(saved["replay_buffer_class"], str) and hyperparams["replay_buffer_class"] is buffer
     assert hyperparams.get("replay_buffer_kwargs", {}).get("n_steps", 1) == (1 if algo == "sac" else DEFAULT_N_STEPS)
+    assert policy_kwargs.get("final_layer_init") == (None if algo == "sac" else DEFAULT_FINAL_LAYER_INIT)
     assert [type(callback) for callback in callbacks] == [SafetyMetricsCallback, LastLayerCallback]
     names = [next(iter(entry)) if isinstance(entry, dict) else entry for entry in saved["env_wrapper"]]
     assert names == ["sb3_safety_layer.wrapper.SafetyLayerWrapper", "sb3_safety_layer.last_layer.ConstraintObservationWrapper"]
