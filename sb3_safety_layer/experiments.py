@@ -101,6 +101,7 @@ METHODS: dict[str, Method] = {
     "safety_layer_last_penalty10_nstep3": _last_layer(n_steps=3),
     "safety_layer_last_penalty10_nstep10": _last_layer(n_steps=10),
     "safety_layer_last_penalty10_nstep10_init3e-3": _last_layer(n_steps=10, final_layer_init=3e-3),
+    "safety_layer_last_penalty10_nstep3_init3e-3": _last_layer(n_steps=3, final_layer_init=3e-3),
     "safety_layer_last_penalty10_nodecay_tau5e-3": _last_layer(critic_weight_decay=0.0, tau=0.005),
     "safety_layer_executed_penalty": Method("qp", learning="executed", actor_penalty=1.0, actor_penalty_scale="constant"),
     "safety_layer_penalty": Method("qp", correction_penalty=0.1),
