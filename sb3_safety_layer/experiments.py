@@ -52,6 +52,7 @@ class Method(NamedTuple):
     actor_penalty: float = 0.0  # κ of the actor's penalty on proposals beyond the linearised constraints
     actor_penalty_scale: str | None = None  # how κ is scaled (last_layer.PENALTY_SCALES); None: the policy's default
     critic_kwargs: dict[str, Any] | None = None  # changes to the paper's critic (training.CRITIC_OPTIONS), None: none
+    actor_penalty_margin: float = 0.0  # ε: the actor's penalty starts this far inside each linearised row
     correction_penalty: float = 0.0  # the weight of CorrectionPenaltyWrapper, 0 for none
 
 
@@ -102,6 +103,10 @@ METHODS: dict[str, Method] = {
     "safety_layer_last_penalty10_nstep10": _last_layer(n_steps=10),
     "safety_layer_last_penalty10_nstep10_init3e-3": _last_layer(n_steps=10, final_layer_init=3e-3),
     "safety_layer_last_penalty10_nstep3_init3e-3": _last_layer(n_steps=3, final_layer_init=3e-3),
+    # the penalty from 0.05 inside each row, so that a proposal pushed against a row settles inside it (the Arena)
+    "safety_layer_last_penalty10_nstep10_init3e-3_inside5e-2": _last_layer(n_steps=10, final_layer_init=3e-3)._replace(
+        actor_penalty_margin=0.05
+    ),
     "safety_layer_last_penalty10_nodecay_tau5e-3": _last_layer(critic_weight_decay=0.0, tau=0.005),
     "safety_layer_executed_penalty": Method("qp", learning="executed", actor_penalty=1.0, actor_penalty_scale="constant"),
     "safety_layer_penalty": Method("qp", correction_penalty=0.1),
@@ -197,6 +202,7 @@ def run_one(run: Run) -> Path:
         actor_penalty=method.actor_penalty,
         actor_penalty_scale=method.actor_penalty_scale,
         critic_kwargs=method.critic_kwargs,
+        actor_penalty_margin=method.actor_penalty_margin,
         correction_penalty=method.correction_penalty,
         verbose=0,
         max_episodes=run.episodes,

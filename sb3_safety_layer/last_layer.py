@@ -9,9 +9,10 @@ same point as the env's layer); its gradient is that of the projection on the ac
 onto the null space of the active rows and bounds (Gros et al. 2020), and for the closed form ``I - g gᵀ/‖g‖²`` on the
 components the box left free.
 
-An optional penalty on the proposal beyond the linearised constraints, ``κ · mean_b ‖[(c + h + margin + g mu) / ‖g‖]₊‖₂``
-(the "+" variants of Kasaura et al. 2023), is added to the actor loss by its gradient, taken before the tanh
-squashing: a saturated tanh would otherwise pass none of it.
+An optional penalty on the proposal beyond the linearised constraints, ``κ · mean_b ‖[(c + h + margin + g mu) / ‖g‖ + ε]₊‖₂``
+(the "+" variants of Kasaura et al. 2023, with ε = 0), is added to the actor loss by its gradient, taken before the
+tanh squashing: a saturated tanh would otherwise pass none of it. With ε > 0 it starts a distance ε inside each row,
+so that a proposal the critic pushes against a row settles inside it rather than on it.
 """
 
 from __future__ import annotations
@@ -103,6 +104,8 @@ class SafetyCorrection:
         or None until :meth:`bind` gives it (until then the actions pass unchanged)
     :param last_layer: correct the actions (else only the penalty acts)
     :param penalty: κ, the weight of the penalty on the proposal's normalised violation (0: none)
+    :param penalty_scale: how κ is scaled, one of :data:`PENALTY_SCALES`
+    :param penalty_margin: ε, the distance inside each row (in the scaled action space) where the penalty starts
     """
 
     def __init__(
@@ -111,9 +114,13 @@ class SafetyCorrection:
         last_layer: bool = True,
         penalty: float = 0.0,
         penalty_scale: str = "constant",
+        penalty_margin: float = 0.0,
     ) -> None:
         if penalty_scale not in PENALTY_SCALES:
             raise ValueError(f"penalty_scale must be one of {PENALTY_SCALES}, got {penalty_scale!r}")
+        if not (isinstance(penalty_margin, int | float) and penalty_margin >= 0 and np.isfinite(penalty_margin)):
+            raise ValueError(f"penalty_margin must be a finite number >= 0, got {penalty_margin!r}")
+        self.penalty_margin = float(penalty_margin)
         self.penalty_scale = penalty_scale
         #: the penalty's scale in the last backward pass (1 unless ``penalty_scale="critic"``)
         self.last_scale = 1.0
@@ -241,11 +248,12 @@ class SafetyCorrection:
 
     def _penalty_gradient(self, mu: np.ndarray, offset: np.ndarray, g: np.ndarray) -> np.ndarray:
         """
-        :return: the gradient of ``κ · mean_b ‖[(offset + g mu) / ‖g‖]₊‖₂`` with respect to ``mu`` (B, d); the
-            penalty's value goes to :attr:`last_penalty`
+        :return: the gradient of ``κ · mean_b ‖[(offset + g mu) / ‖g‖ + ε]₊‖₂`` with respect to ``mu`` (B, d), over the
+            rows an action can move (``g ≠ 0``); the penalty's value goes to :attr:`last_penalty`
         """
         inv_norm = inverse_norms(g)
-        excess = np.maximum((offset + (g @ mu[:, :, None])[:, :, 0]) * inv_norm, 0.0)
+        distance = (offset + (g @ mu[:, :, None])[:, :, 0]) * inv_norm
+        excess = np.maximum(distance + self.penalty_margin * (inv_norm > 0), 0.0)
         size = np.sqrt((excess * excess).sum(axis=1))
         self.last_penalty = self.penalty * float(size.mean())
         weight = np.where(size > 0, 1.0 / np.where(size > 0, size, 1.0), 0.0)[:, None] * excess * inv_norm

@@ -291,6 +291,7 @@ class SafetyPolicyMixin:
     :param last_layer: the actor's output goes through the correction (else only ``actor_penalty`` acts)
     :param actor_penalty: κ, the weight of the penalty on the proposal beyond the linearised constraints
     :param actor_penalty_scale: how κ is scaled, one of :data:`~sb3_safety_layer.last_layer.PENALTY_SCALES`
+    :param actor_penalty_margin: ε, the distance inside each linearised row where the penalty starts (0: on the row)
     :param kwargs: keyword arguments of the algorithm's policy
     """
 
@@ -309,9 +310,15 @@ class SafetyPolicyMixin:
         last_layer: bool = True,
         actor_penalty: float = 0.0,
         actor_penalty_scale: str = "constant",
+        actor_penalty_margin: float = 0.0,
         **kwargs: Any,
     ):
-        self.correction = SafetyCorrection(last_layer=last_layer, penalty=actor_penalty, penalty_scale=actor_penalty_scale)
+        self.correction = SafetyCorrection(
+            last_layer=last_layer,
+            penalty=actor_penalty,
+            penalty_scale=actor_penalty_scale,
+            penalty_margin=actor_penalty_margin,
+        )
         self.safety_kwargs = dict(
             safety_model=safety_model,
             safety_mode=safety_mode,
@@ -319,6 +326,7 @@ class SafetyPolicyMixin:
             last_layer=last_layer,
             actor_penalty=actor_penalty,
             actor_penalty_scale=actor_penalty_scale,
+            actor_penalty_margin=actor_penalty_margin,
         )
         super().__init__(observation_space, action_space, lr_schedule, **kwargs)  # type: ignore[call-arg]
         if safety_model is not None:

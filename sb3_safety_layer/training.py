@@ -162,6 +162,7 @@ def algo_kwargs(
     actor_penalty: float = 0.0,
     actor_penalty_scale: str | None = None,
     critic_kwargs: dict[str, Any] | None = None,
+    actor_penalty_margin: float = 0.0,
 ) -> dict[str, Any]:
     """
     :param algo: ``ddpg``, ``td3`` or ``sac``
@@ -175,6 +176,7 @@ def algo_kwargs(
         :class:`~sb3_safety_layer.policies.PaperDDPGPolicy`'s arguments: DDPG and TD3 only), or None for the paper's;
         with ``last_layer``, DDPG's and TD3's ``n_steps`` is :data:`DEFAULT_N_STEPS` and their ``final_layer_init``
         :data:`DEFAULT_FINAL_LAYER_INIT` unless given
+    :param actor_penalty_margin: ε, the distance inside each linearised row where the actor's penalty starts
     :return: the keyword arguments of the algorithm: the paper's for DDPG (and TD3, with two critics), SB3's for SAC;
         with ``last_layer`` or the penalty, a policy of :mod:`sb3_safety_layer.policies` that
         :class:`~sb3_safety_layer.last_layer.LastLayerCallback` binds to the env's layer
@@ -197,6 +199,8 @@ def algo_kwargs(
         )
         if actor_penalty_scale is not None:
             kwargs["policy_kwargs"]["actor_penalty_scale"] = actor_penalty_scale
+        if actor_penalty_margin:
+            kwargs["policy_kwargs"]["actor_penalty_margin"] = actor_penalty_margin
     if critic_kwargs:
         unknown = sorted(set(critic_kwargs) - set(CRITIC_OPTIONS))
         if unknown:
@@ -349,6 +353,7 @@ def train_agent(
     actor_penalty: float | None = None,
     actor_penalty_scale: str | None = None,
     critic_kwargs: dict[str, Any] | None = None,
+    actor_penalty_margin: float = 0.0,
     correction_penalty: float = 0.0,
     eval_episodes: bool = False,
     checkpoint_every: int | None = None,
@@ -379,6 +384,7 @@ def train_agent(
     :param actor_penalty_scale: how κ is scaled (:data:`~sb3_safety_layer.last_layer.PENALTY_SCALES`); None: the
         policy's default
     :param critic_kwargs: changes to the paper's critic (see :func:`algo_kwargs`), or None
+    :param actor_penalty_margin: ε, the distance inside each linearised row where the actor's penalty starts
     :param correction_penalty: the weight of a penalty on the layer's corrections
         (:class:`~sb3_safety_layer.shaping.CorrectionPenaltyWrapper`), 0 for none
     :param eval_episodes: after each training episode, one deterministic episode on a second env built like the
@@ -441,6 +447,7 @@ def train_agent(
             actor_penalty,
             actor_penalty_scale,
             critic_kwargs,
+            actor_penalty_margin,
         )
         agent = ALGOS[algo](env=env, seed=seed, tensorboard_log=str(out / "tb"), verbose=0, **kwargs)
     callback = SafetyMetricsCallback(verbose=verbose)

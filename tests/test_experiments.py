@@ -293,6 +293,13 @@ def test_the_final_agents_corrections_tell_a_still_actor_from_a_pushing_one(tmp_
         final_corrections(tmp_path / "ddpg" / "seed_0")
 
 
+def test_a_methods_penalty_margin_reaches_the_saved_agent(tmp_path: Path):
+    method = "safety_layer_last_penalty10_nstep10_init3e-3_inside5e-2"
+    reproduce("Ball1D-v0", [method], seeds=1, episodes=1, out=tmp_path)
+    agent = DDPG.load(tmp_path / method / "seed_0" / "model.zip")
+    assert agent.policy.correction.penalty_margin == METHODS[method].actor_penalty_margin == 0.05  # type: ignore[attr-defined]
+
+
 def test_the_executed_action_method_stores_the_layers_action(tmp_path: Path, monkeypatch: pytest.MonkeyPatch):
     passed: dict[str, object] = {}
     train = experiments.train_agent

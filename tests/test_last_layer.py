@@ -166,6 +166,25 @@ def test_the_critic_scaled_penalty_pulls_as_hard_as_the_critic():
         SafetyCorrection(penalty_scale="reward")
 
 
+def test_the_penalty_margin_pushes_proposals_inside_the_rows():
+    # one row along the first action (unit norm), one that no action moves; samples 0.02 and 0.1 inside the first
+    offset = np.array([[-0.02, -0.01], [-0.1, -0.01]])
+    g = np.array([[[1.0, 0.0], [0.0, 0.0]]] * 2)
+    mu = np.zeros((2, 2))
+    on_the_row, inside = SafetyCorrection(penalty=2.0), SafetyCorrection(penalty=2.0, penalty_margin=0.05)
+    np.testing.assert_array_equal(on_the_row._penalty_gradient(mu, offset, g), 0.0)
+    assert on_the_row.last_penalty == 0.0
+    # 0.03 short of the margin: pushed in along the row's normal with κ / B, the rows no action moves left out
+    np.testing.assert_allclose(inside._penalty_gradient(mu, offset, g), [[1.0, 0.0], [0.0, 0.0]])
+    assert inside.last_penalty == pytest.approx(2.0 * 0.03 / 2)
+    with pytest.raises(ValueError, match="penalty_margin"):
+        SafetyCorrection(penalty_margin=-0.1)
+    kwargs = algo_kwargs("ddpg", 1, learning="last_layer", actor_penalty=1.0, actor_penalty_margin=0.05)
+    agent = DDPG(env=ConstraintObservationWrapper(gym.make("Ball1D-v0")), **kwargs)
+    assert agent.policy.correction.penalty_margin == 0.05  # type: ignore[attr-defined]
+    assert "actor_penalty_margin" not in algo_kwargs("ddpg", 1, learning="last_layer", actor_penalty=1.0)["policy_kwargs"]
+
+
 def test_constraint_observation_appends_the_constraint_values():
     env = ConstraintObservationWrapper(gym.make("Ball1D-v0"))
     obs, info = env.reset(seed=0)
