@@ -183,6 +183,8 @@ def algo_kwargs(
     """
     if learning not in LEARNING:
         raise ValueError(f"learning must be one of {LEARNING}, got {learning!r}")
+    if actor_penalty_margin and not actor_penalty:
+        raise ValueError(f"actor_penalty_margin={actor_penalty_margin} moves the actor's penalty: it needs actor_penalty > 0")
     kwargs: dict[str, Any] = {"policy": "MlpPolicy"} if algo == "sac" else paper_ddpg_kwargs(action_dim, noise_dt=noise_dt)
     if algo == "td3":
         kwargs["policy_kwargs"] = {"n_critics": 2}

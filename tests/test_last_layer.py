@@ -183,6 +183,8 @@ def test_the_penalty_margin_pushes_proposals_inside_the_rows():
     agent = DDPG(env=ConstraintObservationWrapper(gym.make("Ball1D-v0")), **kwargs)
     assert agent.policy.correction.penalty_margin == 0.05  # type: ignore[attr-defined]
     assert "actor_penalty_margin" not in algo_kwargs("ddpg", 1, learning="last_layer", actor_penalty=1.0)["policy_kwargs"]
+    with pytest.raises(ValueError, match="needs actor_penalty > 0"):
+        algo_kwargs("ddpg", 1, learning="last_layer", actor_penalty_margin=0.05)
 
 
 def test_constraint_observation_appends_the_constraint_values():
