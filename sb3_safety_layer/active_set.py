@@ -5,8 +5,10 @@ layer (:mod:`sb3_safety_layer.last_layer`) needs for its gradient, and what make
 For ``a* = argmin ½‖a - mu‖²  s.t.  offset_i + g_iᵀa <= 0,  low <= a <= high`` the KKT conditions are necessary
 and sufficient (a strictly convex QP), so a guessed active set whose point meets them gives the exact optimum. Of the
 samples that need a correction, the whole batch first tries the closed form of one active row with the box
-(:func:`one_row`, the common case: 89 % of the corrections of random actions on Ball-3D); when many are left, a
-batched active-set search (:func:`_working_sets`) follows; the rest go to daqp one by one
+(:func:`one_row`, the common case: it settles every sample whose answer has one active row, 84 % of the corrections
+of uniform random proposals on Ball-3D, 100 % on Corridor, 74 % on Arena, and >= 99.9 % of saturated ones on Corridor
+and Arena: ``benchmarks/closed_form_rows.py``); when many are left, a batched active-set search
+(:func:`_working_sets`) follows; the rest go to daqp one by one
 (:func:`~sb3_safety_layer.projection.solve_each`), whose multipliers give their active set.
 """
 
@@ -142,9 +144,12 @@ def one_row(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """
     The corrections a closed form answers exactly, for a whole batch at once: one active row, with the box. The row
-    is that of Eq. (8)-(9) of Dalal et al. 2018 (the largest ``λ_i = v_i / g_iᵀg_i``); the components it pushes past
-    the box are held at their bounds and λ is recomputed on the others (no row crossed: λ = 0, the box alone). An
-    answer is kept where the KKT conditions hold, where it is the exact QP's optimum; the others are left to a solver.
+    is the one the proposal crosses by the largest distance ``v_i / ‖g_i‖``, its multiplier ``λ = v_i / g_iᵀg_i`` as in
+    Eq. (8)-(9) of Dalal et al. 2018 (whose row, the largest λ, is the same where the norms are equal; where they differ,
+    as along a horizon, the farthest half-space is the one whose projection meets the others); the components it
+    pushes past the box are held at their bounds and λ is recomputed on the others (no row crossed: λ = 0, the box
+    alone). An answer is kept where the KKT conditions hold, where it is the exact QP's optimum; the others are left
+    to a solver.
 
     >>> import numpy as np
     >>> mu, g = np.array([[2.0, 0.5], [1.0, 1.0]]), np.array([[[1.0, 1.0]], [[1.0, 1.0]]])  # a_0 + a_1 <= 1
@@ -165,9 +170,9 @@ def one_row(
         samples the closed form settled (n,)
     """
     inv_norm = inverse_norms(g)
-    lam_rows = np.maximum(values, 0.0) * inv_norm * inv_norm
-    picked = np.arange(len(mu)), lam_rows.argmax(axis=1)
-    row, lam = g[picked], lam_rows[picked]
+    distance = np.maximum(values, 0.0) * inv_norm
+    picked = np.arange(len(mu)), distance.argmax(axis=1)
+    row, lam = g[picked], distance[picked] * inv_norm[picked]
     action, tol = mu - lam[:, None] * row, _tolerance(mu, offset, inv_norm)
     held = (action < low) | (action > high)  # none held: inside the box, the KKT conditions are the rows'
     box_ok: np.ndarray | bool = True
@@ -185,9 +190,10 @@ def one_row_sample(
     mu: list[float], offset: list[float], g: list[list[float]], values: list[float], low: list[float], high: list[float]
 ) -> tuple[list[float], int, list[float]] | None:
     """
-    :func:`one_row` for one small sample on Python floats: the row of the largest ``λ_i = v_i / g_iᵀg_i``, the point
-    ``mu - λ g_i`` (the components it pushes past the box held at their bounds, :func:`_held_at_bounds_sample`) kept if
-    it meets the KKT conditions (the same tolerance), where it is the exact QP's optimum.
+    :func:`one_row` for one small sample on Python floats: the row crossed by the largest distance ``v_i / ‖g_i‖``,
+    the point ``mu - λ g_i`` (``λ = v_i / g_iᵀg_i``; the components it pushes past the box held at their bounds,
+    :func:`_held_at_bounds_sample`), kept if it meets the KKT conditions (the same tolerance), where it is the exact
+    QP's optimum.
 
     >>> one_row_sample([1.0, 1.0], [-1.0], [[1.0, 1.0]], [1.0], [-1.0, -1.0], [1.0, 1.0])  # a_0 + a_1 <= 1
     ([0.5, 0.5], 0, [0.0])
@@ -202,14 +208,14 @@ def one_row_sample(
         not settle the sample (another row crossed, a crossed row that cannot act, the box's conditions not met): a
         solver's case
     """
-    best, lam = -1, 0.0
+    best, lam, farthest = -1, 0.0, 0.0
     for i, value in enumerate(values):
-        if value > 0.0:  # a crossed row: its λ (the others' norms matter only to the tolerance, below)
+        if value > 0.0:  # a crossed row: its squared distance (the others' norms matter only to the tolerance, below)
             sq_norm = sum(map(mul, g[i], g[i]))
             if sq_norm <= _EPS:
                 return None
-            if value / sq_norm > lam:
-                best, lam = i, value / sq_norm
+            if value * value / sq_norm > farthest:
+                best, lam, farthest = i, value / sq_norm, value * value / sq_norm
     if best < 0:
         return None
     action = [m - lam * x for m, x in zip(mu, g[best], strict=True)]

@@ -114,6 +114,25 @@ def test_one_row_with_the_box_takes_no_daqp_call():
     assert_daqps_points(batch, solved)
 
 
+def test_the_closed_form_takes_the_farthest_row():
+    # a_1 <= -0.1 (as 0.1 a_1 + 0.01 <= 0: λ = 1, distance 0.1) and a_1 <= -0.5 (λ = 0.5, distance 0.5), both crossed
+    # at 0: the largest λ's point (-0.1, 0) still crosses the second; the farthest row's (-0.5, 0) meets both
+    batch = {
+        "mu": np.zeros((4, 2)),
+        "offset": np.tile([0.01, 0.5], (4, 1)),
+        "g": np.tile([[[0.1, 0.0], [1.0, 0.0]]], (4, 1, 1)),
+        "low": -np.ones(2),
+        "high": np.ones(2),
+    }
+    solved = solve_batch(**batch, few_to_daqp=True)
+    np.testing.assert_allclose(solved.action, np.tile([-0.5, 0.0], (4, 1)), atol=1e-12)
+    assert solved.daqp_calls == 0 and solved.rows[:, 1].all() and not solved.rows[:, 0].any()
+    found = one_row_sample([0.0, 0.0], [0.01, 0.5], [[0.1, 0.0], [1.0, 0.0]], [0.01, 0.5], [-1.0, -1.0], [1.0, 1.0])
+    assert found is not None and found[1] == 1
+    np.testing.assert_allclose(found[0], [-0.5, 0.0], atol=1e-12)
+    assert_daqps_points(batch, solved)
+
+
 def test_a_corner_is_left_to_daqp_in_a_small_batch(monkeypatch: pytest.MonkeyPatch):
     calls = []
     solve = projection._correct_sample
