@@ -66,7 +66,7 @@ def correction_share(algo: DDPG) -> tuple[float, float]:
     with th.no_grad():
         mu = th.tanh(algo.actor.mu[:-1](batch.observations)).double().numpy()  # type: ignore[index,operator]
     offset, g = correction.rows(batch.observations.double().numpy())
-    solved = solve_batch(mu, offset, g, -np.ones(mu.shape[1]), np.ones(mu.shape[1]))
+    solved = solve_batch(mu, offset, g, -np.ones(mu.shape[1]), np.ones(mu.shape[1]), few_to_daqp=True)  # as the layer
     changed = np.abs(solved.action - mu).max(axis=1) > 1e-9
     return float(changed.mean()), solved.daqp_calls / len(mu)
 

@@ -21,7 +21,16 @@ from typing import NamedTuple
 
 import numpy as np
 
-from sb3_safety_layer.projection import EPS, all_finite, dalal_flat, final_check, needs_correction, solve_each, solve_sample
+from sb3_safety_layer.projection import (
+    EPS,
+    all_finite,
+    dalal_flat,
+    final_check,
+    needs_correction,
+    solve_each,
+    solve_sample,
+    squared_norms,
+)
 
 # Working-set changes per sample before daqp takes over (each adds or drops one row).
 _MAX_CHANGES = 12
@@ -128,7 +137,7 @@ def equality_point(mu: np.ndarray, offset: np.ndarray, g: np.ndarray, rows: np.n
 
 def inverse_norms(g: np.ndarray) -> np.ndarray:
     """:return: ``1 / ‖g_i‖`` of every row (B, R), 0 for the rows that cannot act (``g_iᵀg_i <= eps``)"""
-    sq_norm = (g * g).sum(axis=2)
+    sq_norm = squared_norms(g)
     inv_norm = 1.0 / np.sqrt(np.maximum(sq_norm, _EPS))
     inv_norm[sq_norm <= _EPS] = 0.0
     return inv_norm

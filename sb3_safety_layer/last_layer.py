@@ -196,7 +196,8 @@ class SafetyCorrection:
 
     def _correct(self, actions: th.Tensor, mu: np.ndarray, offset: np.ndarray, g: np.ndarray) -> th.Tensor:
         """:return: the solver's actions, with the active set's Jacobian as their gradient when ``actions`` has one"""
-        solved = solve_batch(mu, offset, g, -np.ones(mu.shape[1]), np.ones(mu.shape[1]), self.layer.mode)  # type: ignore[union-attr]
+        bounds = -np.ones(mu.shape[1]), np.ones(mu.shape[1])
+        solved = solve_batch(mu, offset, g, *bounds, self.layer.mode, few_to_daqp=True)  # type: ignore[union-attr]
         if self.counting:
             change = solved.action - mu
             self.proposals += len(mu)

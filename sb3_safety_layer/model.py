@@ -30,6 +30,10 @@ ACTIVATIONS: dict[str, type[nn.Module]] = {"relu": nn.ReLU, "tanh": nn.Tanh, "el
 _KEEP_ONE = frozenset({"relu", "elu"})
 #: The numpy pass's layers: each weight, with the bias that is not a row of it (or None).
 NumpyLayers = list[tuple[np.ndarray, np.ndarray | None]]
+# From this many hidden values on, the numpy pass's relu is torch's in-place kernel on the same memory: on 10^6 float32
+# values ~0.1 ms against ~0.53 ms for np.maximum (a training batch of the Corridor's 40 rows); numpy's is cheaper
+# below ~4 800 (one env's step).
+_TORCH_RELU_MIN = 4096
 
 
 @lru_cache(maxsize=16)
@@ -200,7 +204,12 @@ class SafetySignalModel(nn.Module):
         x = x.reshape(rows, 1, -1) if size == 1 else x.reshape(size, rows, -1).transpose(1, 0, 2)
         relu = self.activation == "relu"
         for weight, bias in layers[1:]:
-            x = np.maximum(x, 0.0, out=x) if relu else self._numpy_activation(x)
+            if not relu:
+                x = self._numpy_activation(x)
+            elif x.size < _TORCH_RELU_MIN:
+                np.maximum(x, 0.0, out=x)
+            else:
+                th.relu_(th.from_numpy(x))
             x = x @ weight  # (H * K, B, in) @ (H * K, in, out)
             if bias is not None:
                 x += bias
