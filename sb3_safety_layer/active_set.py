@@ -155,10 +155,10 @@ def one_row(
     The corrections a closed form answers exactly, for a whole batch at once: one active row, with the box. The row
     is the one the proposal crosses by the largest distance ``v_i / ‖g_i‖``, its multiplier ``λ = v_i / g_iᵀg_i`` as in
     Eq. (8)-(9) of Dalal et al. 2018 (whose row, the largest λ, is the same where the norms are equal; where they differ,
-    as along a horizon, the farthest half-space is the one whose projection meets the others); the components it
-    pushes past the box are held at their bounds and λ is recomputed on the others (no row crossed: λ = 0, the box
-    alone). An answer is kept where the KKT conditions hold, where it is the exact QP's optimum; the others are left
-    to a solver.
+    as along a horizon, only the farthest can be an answer's one active row: the answer lies at least as far as every
+    crossed half-space); the components it pushes past the box are held at their bounds and λ is recomputed on the
+    others (no row crossed: λ = 0, the box alone). An answer is kept where the KKT conditions hold, where it is the
+    exact QP's optimum; the others are left to a solver.
 
     >>> import numpy as np
     >>> mu, g = np.array([[2.0, 0.5], [1.0, 1.0]]), np.array([[[1.0, 1.0]], [[1.0, 1.0]]])  # a_0 + a_1 <= 1

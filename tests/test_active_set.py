@@ -115,7 +115,7 @@ def test_one_row_with_the_box_takes_no_daqp_call():
 
 
 def test_the_closed_form_takes_the_farthest_row():
-    # a_1 <= -0.1 (as 0.1 a_1 + 0.01 <= 0: λ = 1, distance 0.1) and a_1 <= -0.5 (λ = 0.5, distance 0.5), both crossed
+    # a_0 <= -0.1 (as 0.1 a_0 + 0.01 <= 0: λ = 1, distance 0.1) and a_0 <= -0.5 (λ = 0.5, distance 0.5), both crossed
     # at 0: the largest λ's point (-0.1, 0) still crosses the second; the farthest row's (-0.5, 0) meets both
     batch = {
         "mu": np.zeros((4, 2)),
