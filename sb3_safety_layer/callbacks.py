@@ -896,7 +896,9 @@ class SafetyModelRefitCallback(BaseCallback):
 
     Logs ``safety/model_r2`` (worst held-out R² over the constraints, after the refit), ``safety/model_r2_before`` (the
     same data, before), ``safety/margin`` (the largest one-step margin), ``safety/refit_samples``,
-    ``safety/refit_triggered`` (1: the trigger, 0: the period) and ``safety/refit_seconds``; with the trigger, also
+    ``safety/refit_triggered`` (1: the trigger, 0: the period), ``safety/refit_rescaled`` (the inputs the refit's data
+    move beyond :data:`~sb3_safety_layer.model.RESTANDARDISE_FACTOR` stds, rescaled before it fine-tunes: see
+    :meth:`~sb3_safety_layer.model.SafetySignalModel.restandardise`) and ``safety/refit_seconds``; with the trigger, also
     ``safety/margin_exceedance`` (its largest share of exceedances). :attr:`history` keeps one dict of these per refit.
 
     :param refit_freq: env steps between refits
@@ -1061,6 +1063,7 @@ class SafetyModelRefitCallback(BaseCallback):
         train, test = data.split(self.test_fraction, seed=self.seed + len(self.history))
         k = model.num_constraints
         before = min(evaluate_fit(model, test)[1][:k])
+        rescaled = model.restandardise(train.observations)
         generator = th.Generator().manual_seed(self.seed + len(self.history))
         train_safety_model(model, train, self.epochs, self.batch_size, self.learning_rate, generator, False)
         level = self._level()
@@ -1077,6 +1080,7 @@ class SafetyModelRefitCallback(BaseCallback):
             "safety/model_r2_before": before,
             "safety/margin": float(model.margin[:k].max()),
             "safety/refit_samples": float(len(data)),
+            "safety/refit_rescaled": float(rescaled),
             "safety/refit_triggered": float(triggered),
             "safety/refit_seconds": time.perf_counter() - start,
         }

@@ -34,6 +34,13 @@ NumpyLayers = list[tuple[np.ndarray, np.ndarray | None]]
 # values ~0.1 ms against ~0.53 ms for np.maximum (a training batch of the Corridor's 40 rows); numpy's is cheaper
 # below ~4 800 (one env's step).
 _TORCH_RELU_MIN = 4096
+#: The spread (root mean square about the pre-training mean), in pre-training stds, beyond which a refit rescales an
+#: input (:meth:`SafetySignalModel.restandardise`): in the paper envs' random-action data the farthest single input
+#: lies 9.9 stds out (the Corridor's), the spread of each is 1 by construction.
+RESTANDARDISE_FACTOR = 10.0
+#: A pre-training input whose std is below this is constant there: it is standardised by 1 and its weights are zero, so
+#: the model ignores it until a refit sees it move (:meth:`SafetySignalModel.restandardise`).
+CONSTANT_STD = 1e-6
 
 
 @lru_cache(maxsize=16)
@@ -268,6 +275,26 @@ class SafetySignalModel(nn.Module):
             unit[:, -1] = 1.0  # the constant unit: 1 from the input's constant 1
             weight = th.cat([weight, unit], dim=2)
         return weight, None
+
+    @th.no_grad()
+    def restandardise(self, observations: np.ndarray, factor: float = RESTANDARDISE_FACTOR) -> int:
+        """
+        Rescale the inputs that ``observations`` move far beyond the pre-training data: where their root mean square
+        about the stored mean exceeds ``factor`` times the stored std, that spread becomes the std (the weights stay, so
+        such an input's effect shrinks to the scale it was fitted at). A refit calls it before it fine-tunes: an input
+        standardised by a std its new values exceed ten-thousandfold (a contact force that pre-training never saw
+        move) makes the predictions and the fine-tuning's steps explode.
+
+        :param observations: observations, shape (N, obs_dim)
+        :param factor: the spread, in stored stds, above which an input is rescaled
+        :return: the number of inputs rescaled
+        """
+        obs = th.as_tensor(observations, dtype=th.float64).reshape(-1, self.obs_dim)
+        spread = (obs - self.obs_mean.double()).pow(2).mean(dim=0).sqrt()
+        far = spread > factor * self.obs_std.double()
+        self.obs_std[far] = spread[far].to(self.obs_std.dtype)
+        self.invalidate_cache()
+        return int(far.sum())
 
     def invalidate_cache(self) -> None:
         """Forget the numpy copies of the weights; call it after changing the weights by hand."""

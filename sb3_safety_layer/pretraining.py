@@ -27,7 +27,7 @@ from sb3_safety_layer.calibration import MARGIN_LEVEL, calibrate_margin, check_l
 from sb3_safety_layer.data import Transitions, collect_transitions
 from sb3_safety_layer.envs import VELOCITY_ENV_IDS
 from sb3_safety_layer.feasibility import INFEASIBLE_WARNING, Feasibility, measure_feasibility
-from sb3_safety_layer.model import SafetySignalModel
+from sb3_safety_layer.model import CONSTANT_STD, SafetySignalModel
 from sb3_safety_layer.version import __version__
 
 # Pre-training defaults per env (the paper's one-step model elsewhere). Spaceship dynamics are second order:
@@ -152,9 +152,17 @@ def _tensors(data: Transitions) -> tuple[th.Tensor, th.Tensor, th.Tensor, th.Ten
 
 
 def _fit_statistics(model: SafetySignalModel, data: Transitions) -> None:
+    """
+    The input standardisation and the output scales of ``data``. An input constant in ``data`` (a contact force of a
+    body that random actions never bring to touch) is standardised by 1 with zero weights, as scikit-learn's scaler
+    leaves a constant feature: divided by a std of ~0, its first change would make the predictions explode.
+    """
     with th.no_grad():
         model.obs_mean.copy_(th.as_tensor(data.observations.mean(axis=0)))
-        model.obs_std.copy_(th.as_tensor(data.observations.std(axis=0)).clamp_min(1e-6))
+        std = th.as_tensor(data.observations.std(axis=0))
+        constant = std < CONSTANT_STD
+        model.obs_std.copy_(th.where(constant, th.ones_like(std), std))
+        model.weights[0][:, constant, :] = 0.0
         mean_change = np.abs(data.deltas()).sum(axis=0) / np.maximum(data.valid.sum(axis=0), 1)
         model.delta_scale.copy_(th.as_tensor(mean_change).clamp_min(1e-6))
 

@@ -10,7 +10,7 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.logger import configure
 from stable_baselines3.common.vec_env import SubprocVecEnv
 
-from sb3_safety_layer import SafetyLayerWrapper, collect_transitions, pretrain_safety_model
+from sb3_safety_layer import SafetyLayerWrapper, SafetySignalModel, collect_transitions, pretrain_safety_model
 from sb3_safety_layer.callbacks import SafetyModelRefitCallback, find_safety_models
 from sb3_safety_layer.pretraining import evaluate_fit
 
@@ -146,3 +146,48 @@ def test_a_refit_follows_a_shift_of_the_dynamics_and_not_a_stationary_stream(bal
     assert callback.history and callback.history[0]["safety/refit_triggered"] == 1.0
     assert shift_at < callback.history[0]["timesteps"] <= shift_at + 300  # within a few hundred steps of the shift
     assert callback.history[0]["safety/refit_seconds"] > 0
+
+
+class ContactForce(gym.ObservationWrapper):
+    """Ball-1D's observation and one more input: 0 while ``moving`` is False (a body that random actions never bring to
+    touch), then large and unrelated to the constraints (its contact force)."""
+
+    def __init__(self, env, moving):
+        super().__init__(env)
+        box = env.observation_space
+        self.observation_space = gym.spaces.Box(np.append(box.low, -np.inf), np.append(box.high, np.inf), dtype=box.dtype)
+        self.moving, self.rng = moving, np.random.default_rng(0)
+
+    def observation(self, observation):
+        force = 100.0 * self.rng.standard_normal() if self.moving else 0.0
+        return np.append(observation, force).astype(self.observation_space.dtype)
+
+
+def test_an_input_constant_in_pretraining_is_ignored_until_a_refit_rescales_it(tmp_path):
+    model, report = pretrain_safety_model(ContactForce(gym.make("Ball1D-v0"), moving=False), n_steps=10_000, seed=0)
+    assert report.min_test_r2 > 0.99 and model.obs_std[-1] == 1.0
+    moving = collect_transitions(ContactForce(gym.make("Ball1D-v0"), moving=True), 2_000, seed=11)
+    assert min(evaluate_fit(model, moving)[1]) > 0.99  # not divided by a std of ~0: the new input changes nothing
+    env = SafetyLayerWrapper(ContactForce(gym.make("Ball1D-v0"), moving=True), model)
+    agent = TD3("MlpPolicy", env, learning_starts=10_000, seed=0)  # random actions only
+    agent.set_logger(configure(str(tmp_path), ["csv"]))
+    callback = SafetyModelRefitCallback(refit_freq=1_000, min_samples=500, epochs=5, trigger_alpha=None)
+    agent.learn(2_000, callback=callback)
+    assert [record["safety/refit_rescaled"] for record in callback.history] == [1.0, 0.0]  # once, by its spread
+    assert 50.0 < model.obs_std[-1] < 200.0
+    # fine-tuned on inputs of unit scale it stays exact: not rescaled, the force enters at ~100 and the refits end at
+    # R² 0.9985 / 0.9989 with margins of 0.007 / 0.006
+    assert min(record["safety/model_r2"] for record in callback.history) > 0.9995
+    assert callback.history[-1]["safety/margin"] < 0.003
+
+
+def test_restandardise_rescales_only_the_inputs_moved_far():
+    box = gym.spaces.Box(-np.inf, np.inf, (3,))
+    model = SafetySignalModel(box, gym.spaces.Box(-1.0, 1.0, (1,)), num_constraints=1)
+    with th.no_grad():
+        model.obs_std.copy_(th.tensor([1.0, 1e-3, 1.0]))
+    obs = np.random.default_rng(0).normal(size=(1_000, 3)) * [9.0, 1.0, 11.0]  # 9 and 11 stds, and 1000
+    g_before, _ = model.predict(obs[:1])
+    assert model.restandardise(obs) == 2
+    np.testing.assert_allclose(model.obs_std.numpy(), [1.0, 1.0, 11.0], rtol=0.06)
+    assert not np.allclose(model.predict(obs[:1])[0], g_before)  # the cached numpy weights follow
