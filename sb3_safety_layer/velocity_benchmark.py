@@ -270,7 +270,7 @@ def _write_report(out: Path) -> list[dict[str, Any]]:
         for folder, result in runs:
             writer.writerows(episode_rows(folder, result))
     results = [result for _, result in runs]
-    (out / "summary.md").write_text(summary_table(results) + "\n")
+    (out / "summary.md").write_text(summary_table(results) + "\n\n" + cost_table(runs) + "\n")
     for env_id in sorted({result["env_id"] for result in results}):
         by_method: dict[str, list[dict[str, np.ndarray]]] = {}
         for folder, result in runs:
@@ -304,6 +304,68 @@ def summary_table(results: list[dict[str, Any]]) -> str:
             f"{_spread(100 * share, '.2f')} % | {_spread(final, '.0f')} |"
         )
     return "\n".join(lines)
+
+
+def cost_table(runs: list[tuple[Path, dict[str, Any]]]) -> str:
+    """
+    :param runs: the folder and result of each finished run (:func:`finished_runs`)
+    :return: a Markdown table of the runs with the layer, grouped as :func:`summary_table`: where their cost falls
+        (:func:`cost_breakdown`), their refits and wall time; a value that runs from before it was recorded lack is
+        over the others, named "(n of m seeds)", or "–"
+    """
+    lines = [
+        "| env | algo | method | seeds | cumulative training cost | in infeasible steps | in steps predicted safe | "
+        "in episodes ended by the first refit | refits | by the trigger | refits' share of the wall time (%) | "
+        "wall time (min) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    layer_runs = [(folder, result) for folder, result in runs if result["method"] != "plain"]
+    for key in sorted({_row_key(result) for _, result in layer_runs}):
+        group = [cost_breakdown(folder, result) for folder, result in layer_runs if _row_key(result) == key]
+        env_id, algo, method, _ = key
+
+        def cell(name: str, spec: str, scale: float = 1.0, group: list[dict[str, float]] = group) -> str:
+            values = np.array([breakdown[name] for breakdown in group]) * scale
+            values = values[np.isfinite(values)]
+            if len(values) == 0:
+                return "–"
+            return _spread(values, spec) + ("" if len(values) == len(group) else f" ({len(values)} of {len(group)} seeds)")
+
+        lines.append(
+            f"| {env_id} | {algo.upper()} | {method} | {len(group)} | {cell('cost', '.0f')} | "
+            f"{cell('infeasible_cost', '.0f')} | {cell('predicted_safe_cost', '.0f')} | "
+            f"{cell('first_refit_cost', '.0f')} | {cell('refits', '.0f')} | {cell('triggered_refits', '.0f')} | "
+            f"{cell('refit_share', '.1f', 100)} | {cell('seconds', '.0f', 1 / 60)} |"
+        )
+    return "\n".join(lines)
+
+
+def cost_breakdown(folder: Path, result: dict[str, Any]) -> dict[str, float]:
+    """
+    :param folder: a finished run's folder
+    :param result: its result
+    :return: its cumulative training cost ``cost``, the part in steps where no action kept the linearised constraints
+        (``infeasible_cost``) and the rest, in steps the model predicted safe (``predicted_safe_cost``), the cost of the
+        episodes that ended by the step of the first refit (``first_refit_cost``: the pre-trained model's share), the
+        number of refits (``refits``, ``triggered_refits``), their share of the run's wall time (``refit_share``) and
+        the wall time (``seconds``); NaN where the run did not record it
+    """
+    refits = result.get("refits", [])
+    nan = float("nan")
+    infeasible = float(result.get("infeasible_cost", nan))
+    timesteps, cumulative = cumulative_cost(read_monitor(folder / "monitor.csv"))
+    first = refits[0]["timesteps"] if refits else float(result["steps"])
+    before = cumulative[timesteps <= first]
+    return {
+        "cost": float(result["cumulative_cost"]),
+        "infeasible_cost": infeasible,
+        "predicted_safe_cost": float(result["cumulative_cost"]) - infeasible,
+        "first_refit_cost": float(before[-1]) if len(before) else 0.0,
+        "refits": float(len(refits)),
+        "triggered_refits": sum(refit.get("safety/refit_triggered", nan) for refit in refits),
+        "refit_share": sum(refit.get("safety/refit_seconds", nan) for refit in refits) / result["seconds"],
+        "seconds": float(result["seconds"]),
+    }
 
 
 def _row_key(result: dict[str, Any]) -> tuple[str, str, str, int]:

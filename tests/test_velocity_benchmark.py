@@ -7,7 +7,7 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 from sb3_safety_layer import SafetySignalModel
 from sb3_safety_layer.calibration import TRIGGER_ALPHA
 from sb3_safety_layer.cli import main
-from sb3_safety_layer.velocity_benchmark import summary_table
+from sb3_safety_layer.velocity_benchmark import cost_table, summary_table
 
 pytest.importorskip("mujoco", reason="the velocity benchmark needs the mujoco extra")
 
@@ -45,7 +45,8 @@ def test_velocity_command_runs_resumes_and_writes_its_files(tmp_path, capsys):
     assert float(plain[-1]["cumulative_cost"]) == sum(float(row["cost"]) for row in plain)
     assert (out / "SB3SafeHopperVelocity-v0" / "learning_curves.png").stat().st_size > 1000
     summary = (out / "summary.md").read_text()
-    assert summary.count("SB3SafeHopperVelocity-v0") == 4 and "cumulative training cost" in summary
+    # a row per run in the summary, then one per run with the layer in the table of where the cost falls
+    assert summary.count("SB3SafeHopperVelocity-v0") == 4 + 2 and "in steps predicted safe" in summary
     # resumable: a second call skips every finished run
     stamps = {path: path.stat().st_mtime_ns for path in out.glob("*/*/*/result.json")}
     capsys.readouterr()
@@ -63,6 +64,44 @@ def test_summary_table_keeps_runs_of_different_lengths_apart():
     rows = summary_table(results).splitlines()[2:]
     assert len(rows) == 2
     assert "| 1 | 30000 | 1300 | 4.33 % |" in rows[0] and "| 1 | 40000 | 1000 | 2.50 % |" in rows[1]
+
+
+def _monitor(folder, lengths, costs):
+    folder.mkdir(parents=True)
+    rows = [f"0,{length},0,{cost},{int(cost > 0)}" for length, cost in zip(lengths, costs, strict=True)]
+    (folder / "monitor.csv").write_text("\n".join(["#{}", "r,l,t,episode_cost,episode_violations", *rows, ""]))
+    return folder
+
+
+def test_cost_table_splits_the_cost_and_names_values_some_seeds_lack(tmp_path):
+    run = {"env_id": "SB3SafeHopperVelocity-v0", "algo": "sac", "method": "layer_last", "steps": 3000, "seconds": 600.0}
+    refits = [{"timesteps": 2000.0, "safety/refit_triggered": 1.0, "safety/refit_seconds": 6.0}]
+    runs = [
+        # the first refit at step 2000: the two episodes ended by then cost 3, the third 5
+        (
+            _monitor(tmp_path / "a", [1000, 1000, 1000], [1, 2, 5]),
+            {**run, "seed": 0, "cumulative_cost": 8.0, "infeasible_cost": 6.0, "refits": refits * 2},
+        ),
+        # a run from before infeasible_cost and the refits' reason and time were recorded
+        (
+            _monitor(tmp_path / "b", [1500, 1500], [4, 0]),
+            {**run, "seed": 1, "cumulative_cost": 4.0, "refits": [{"timesteps": 1500.0}]},
+        ),
+        (_monitor(tmp_path / "c", [3000], [9]), {**run, "method": "plain", "seed": 0, "cumulative_cost": 9.0}),
+    ]
+    (row,) = cost_table(runs).splitlines()[2:]  # the run without the layer has no row
+    cells = [cell.strip() for cell in row.strip("|").split("|")]
+    assert cells[3:] == [
+        "2",
+        "6 (4-8)",
+        "6 (1 of 2 seeds)",
+        "2 (1 of 2 seeds)",
+        "4 (3-4)",
+        "2 (1-2)",
+        "2 (1 of 2 seeds)",
+        "2.0 (1 of 2 seeds)",
+        "10 (10-10)",
+    ]
 
 
 def test_velocity_with_the_layer_as_the_actors_last_layer(tmp_path, capsys):
