@@ -975,9 +975,43 @@ class SafetyModelRefitCallback(BaseCallback):
         self._window: deque[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = deque(maxlen=buffer_size)
         self._pending: list[tuple[np.ndarray, np.ndarray]] = []
         self._since_refit = 0
+        self._restored_model: dict[str, Any] | None = None
+
+    def get_state(self) -> dict[str, Any]:
+        """
+        :return: what a resumed run needs (at an episode's end): the kept transitions, the refits so far, the trigger
+            and the model as the refits left it (weights, standardisation, margin), for :meth:`set_state`
+        """
+        model = self.models[0]
+        return {
+            "window": list(self._window),
+            "history": [dict(record) for record in self.history],
+            "since_refit": self._since_refit,
+            "triggered": self._triggered,
+            "trigger": self.trigger,
+            "model": {"state_dict": model.state_dict(), "margin": model.margin.copy(), "margin_level": model.margin_level},
+        }
+
+    def set_state(self, state: dict[str, Any]) -> None:
+        """
+        Go on from :meth:`get_state`; the model's state reaches the training env's models when training starts.
+
+        :param state: the state
+        """
+        self._window = deque(state["window"], maxlen=self.buffer_size)
+        self.history = [dict(record) for record in state["history"]]
+        self._since_refit, self._triggered, self.trigger = state["since_refit"], state["triggered"], state["trigger"]
+        self._pending = []  # the resumed run starts with a reset
+        self._restored_model = state["model"]
 
     def _on_training_start(self) -> None:
         self.models = find_safety_models(self.training_env)
+        if self._restored_model is not None:
+            for model in self.models:
+                model.load_state_dict(self._restored_model["state_dict"])
+                model.margin = self._restored_model["margin"].copy()
+                model.margin_level = self._restored_model["margin_level"]
+            self._restored_model = None
         if self.trigger_alpha is not None and self.trigger is None:
             model = self.models[0]
             self.trigger = MarginTrigger(

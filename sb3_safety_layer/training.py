@@ -254,35 +254,51 @@ class Stateful(Protocol):
 
 class EpisodeCheckpoint(BaseCallback):
     """
-    Every ``every`` finished episodes, save what resuming the run needs into ``folder``: the agent (its action noise
-    included), its replay buffer, the states of ``stateful`` callbacks, and in ``checkpoint.json`` the episodes and
-    steps so far and the monitor's elapsed time. It saves at the start of the step after the episode's end, once SB3
-    has stored the episode's last transition and trained on it; it writes a ``.tmp`` folder and renames it, so a
-    cut-off save leaves the previous checkpoint. One env only (episodes of several envs do not end together).
+    Every ``every`` finished episodes (or, with ``unit="steps"``, at the first episode's end ``every`` steps after the
+    last checkpoint), save what resuming the run needs into ``folder``: the agent (its action noise included), its
+    replay buffer, the states of ``stateful`` callbacks, and in ``checkpoint.json`` the episodes and steps so far and
+    the monitor's elapsed time. It saves at the start of the step after the episode's end, once SB3 has stored the
+    episode's last transition and trained on it; it writes a ``.tmp`` folder and renames it, so a cut-off save leaves
+    the previous checkpoint. One env only (episodes of several envs do not end together). :func:`read_checkpoint` and
+    :func:`load_checkpoint_agent` go on from it.
 
     :param folder: the checkpoint's folder
-    :param every: episodes between two checkpoints (>= 1)
+    :param every: episodes (or steps) between two checkpoints (>= 1)
     :param metrics: the run's :class:`SafetyMetricsCallback`, which counts the episodes
     :param stateful: the callbacks whose state is saved, by name
     :param monitor: the run's ``Monitor``, whose elapsed time is saved
+    :param unit: ``episodes`` or ``steps``, what ``every`` counts
     """
 
     def __init__(
-        self, folder: Path, every: int, metrics: SafetyMetricsCallback, stateful: dict[str, Stateful], monitor: Monitor
+        self,
+        folder: Path,
+        every: int,
+        metrics: SafetyMetricsCallback,
+        stateful: dict[str, Stateful],
+        monitor: Monitor,
+        unit: str = "episodes",
     ) -> None:
         super().__init__()
         if isinstance(every, bool) or not isinstance(every, int) or every < 1:
             raise ValueError(f"checkpoint_every must be an integer >= 1, got {every!r}")
+        if unit not in ("episodes", "steps"):
+            raise ValueError(f"expected unit 'episodes' or 'steps', got {unit!r}")
         self.folder, self.every, self.metrics, self.stateful, self.monitor = folder, every, metrics, stateful, monitor
+        self.unit = unit
         self._due = False
+        self._saved_at = 0
 
     def _on_training_start(self) -> None:
         if self.training_env.num_envs != 1:
             raise ValueError(f"checkpoints need one env, got {self.training_env.num_envs}")
+        self._saved_at = self.num_timesteps
 
     def _on_step(self) -> bool:
-        if self.locals["dones"][0] and self.metrics.num_episodes % self.every == 0:
-            self._due = True
+        if self.locals["dones"][0] and self.unit == "episodes":
+            self._due |= self.metrics.num_episodes % self.every == 0
+        elif self.locals["dones"][0]:
+            self._due |= self.num_timesteps - self._saved_at >= self.every
         return True
 
     def _on_rollout_start(self) -> None:
@@ -307,6 +323,38 @@ class EpisodeCheckpoint(BaseCallback):
         (tmp / "checkpoint.json").write_text(json.dumps(info) + "\n")
         shutil.rmtree(self.folder, ignore_errors=True)
         tmp.rename(self.folder)
+        self._saved_at = self.num_timesteps
+
+
+def read_checkpoint(folder: Path, monitor_file: Path) -> tuple[dict[str, Any], dict[str, Any]]:
+    """
+    :param folder: a checkpoint of :class:`EpisodeCheckpoint`
+    :param monitor_file: the run's ``monitor.csv``, cut back to the episodes the checkpoint covers
+    :return: what ``checkpoint.json`` holds (``episodes``, ``timesteps``, ``elapsed``) and the callbacks' states
+    """
+    progress = json.loads((folder / "checkpoint.json").read_text())
+    _keep_lines(monitor_file, 2 + progress["episodes"])  # the header lines, then one row an episode
+    return progress, pickle.loads((folder / "callbacks.pkl").read_bytes())
+
+
+def load_checkpoint_agent(
+    algo: type[BaseAlgorithm], folder: Path, env: gym.Env, tensorboard_log: str, seed: int, progress: dict[str, Any]
+) -> BaseAlgorithm:
+    """
+    :param algo: the agent's class
+    :param folder: a checkpoint of :class:`EpisodeCheckpoint`
+    :param env: the run's env, its ``Monitor`` appending to the CSV
+    :param tensorboard_log: the run's TensorBoard folder (``learn(reset_num_timesteps=False)`` goes on in its last run)
+    :param seed: the run's seed: the resumed streams are seeded with it plus the episodes done (so the resumed run is
+        not the uninterrupted one step for step)
+    :param progress: the checkpoint's progress (:func:`read_checkpoint`)
+    :return: the agent with its replay buffer, at the start of a new episode
+    """
+    agent = algo.load(folder / "model.zip", env=env, tensorboard_log=tensorboard_log, verbose=0)
+    agent.load_replay_buffer(folder / "replay_buffer.pkl")  # type: ignore[attr-defined]
+    agent.set_random_seed(seed + progress["episodes"])
+    agent._last_obs = None  # type: ignore[assignment]  # a new episode starts
+    return agent
 
 
 def _keep_lines(path: Path, count: int) -> None:
@@ -424,21 +472,17 @@ def train_agent(
     )
     checkpoint = out / CHECKPOINT_FOLDER
     resumed = checkpoint_every is not None and (checkpoint / "checkpoint.json").is_file()
-    progress_so_far = json.loads((checkpoint / "checkpoint.json").read_text()) if resumed else {"episodes": 0}
+    progress_so_far: dict[str, Any] = {"episodes": 0}
     states: dict[str, Any] = {}
     if resumed:
-        states = pickle.loads((checkpoint / "callbacks.pkl").read_bytes())
-        _keep_lines(out / "monitor.csv", 2 + progress_so_far["episodes"])  # the header lines, then one row an episode
+        progress_so_far, states = read_checkpoint(checkpoint, out / "monitor.csv")
         if eval_episodes:
             _keep_lines(out / EVALUATION_FILE, 1 + states["evaluation"]["num_evaluations"])
     env = make_env(env_id, out / "monitor.csv", append_monitor=resumed, **env_kwargs)
     monitor = _find_monitor(env)
     if resumed:
         monitor.t_start = time.time() - progress_so_far["elapsed"]
-        agent = ALGOS[algo].load(checkpoint / "model.zip", env=env, tensorboard_log=str(out / "tb"), verbose=0)
-        agent.load_replay_buffer(checkpoint / "replay_buffer.pkl")  # type: ignore[attr-defined]
-        agent.set_random_seed(seed + progress_so_far["episodes"])
-        agent._last_obs = None  # type: ignore[assignment]  # a new episode starts
+        agent = load_checkpoint_agent(ALGOS[algo], checkpoint, env, str(out / "tb"), seed, progress_so_far)
     else:
         action_dim = int(np.prod(env.action_space.shape))  # type: ignore[arg-type]
         kwargs = algo_kwargs(

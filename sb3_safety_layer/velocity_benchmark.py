@@ -6,8 +6,9 @@ its over-limit steps from the first step on.
 Each run writes ``<out>/<env>/<algo>_<method>/seed_<seed>/``: ``monitor.csv`` and TensorBoard logs (``tb/``: the
 ``safety/*`` tags of :class:`~sb3_safety_layer.callbacks.SafetyMetricsCallback` and of the refits) while it trains,
 then ``result.json`` when it finishes (and, with the layer, ``safety_model.pt``, the pre-trained model, and
-``safety_model_refit.pt``, the model as the last refit left it). A run whose ``result.json`` exists is skipped, so
-an interrupted benchmark resumes where it stopped. After every run the command rewrites ``<out>/episodes.csv`` (one
+``safety_model_refit.pt``, the model as the last refit left it). A run whose ``result.json`` exists is skipped and an
+unfinished one goes on from its last checkpoint (``checkpoint/``, every :data:`CHECKPOINT_STEPS` steps), so an
+interrupted benchmark resumes where it stopped. After every run the command rewrites ``<out>/episodes.csv`` (one
 row per training episode), ``<out>/summary.md`` and ``<out>/<env>/learning_curves.png`` (return and cumulative cost
 against steps) from every finished run in ``<out>``.
 """
@@ -17,6 +18,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import shutil
 import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
@@ -27,7 +29,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import torch as th
-from filelock import FileLock
+from filelock import FileLock, Timeout
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.monitor import Monitor
@@ -40,6 +42,7 @@ from sb3_safety_layer.constraints import make_constrained_env
 from sb3_safety_layer.experiments import Executor, LocalExecutor, make_executor
 from sb3_safety_layer.info_keys import EPISODE_COST, MONITOR_INFO_KEYWORDS
 from sb3_safety_layer.last_layer import ConstraintObservationWrapper, LastLayerCallback
+from sb3_safety_layer.model import SafetySignalModel
 from sb3_safety_layer.policies import SafeSACPolicy, SafeTD3Policy
 from sb3_safety_layer.pretraining import pretrain_safety_model, pretrain_settings
 from sb3_safety_layer.results import (
@@ -51,7 +54,14 @@ from sb3_safety_layer.results import (
     save_figure,
 )
 from sb3_safety_layer.training import ALGOS as TRAINING_ALGOS
-from sb3_safety_layer.training import DEFAULT_ACTOR_PENALTY
+from sb3_safety_layer.training import (
+    CHECKPOINT_FOLDER,
+    DEFAULT_ACTOR_PENALTY,
+    EpisodeCheckpoint,
+    Stateful,
+    load_checkpoint_agent,
+    read_checkpoint,
+)
 from sb3_safety_layer.wrapper import SafetyLayerWrapper
 
 ALGOS: dict[str, type[BaseAlgorithm]] = {name: TRAINING_ALGOS[name] for name in ("sac", "td3")}
@@ -63,6 +73,9 @@ METHODS = ("plain", "layer", "layer_last")
 #: 94–99 % of its return, ``docs/VELOCITY.md``)
 DEFAULT_METHODS = ("plain", "layer_last")
 RESULT_FILE = "result.json"
+#: A run's checkpoint: at the first episode's end this many steps after the last (Humanoid: ~11 min of training; its
+#: 1.1 GB saved in ~6 s)
+CHECKPOINT_STEPS = 20_000
 EPISODE_COLUMNS = ("env", "algo", "method", "seed", "episode", "timesteps", "return", "length", "cost", "cumulative_cost")
 
 
@@ -130,7 +143,13 @@ def _agent(run: BenchmarkRun, env: gym.Env) -> BaseAlgorithm:
     SB3's defaults, with the zoo's MuJoCo ``learning_starts`` and, for TD3, its Gaussian action noise (0.1); for
     ``layer_last`` the layer as the actor's last layer, with the actor penalty (``docs/safety_layer.md``).
     """
-    kwargs: dict[str, Any] = {"learning_starts": run.learning_starts, "policy": "MlpPolicy"}
+    # A buffer of the run's length trains as SB3's default of 10⁶ (it never wraps), in a fifth of the memory and of a
+    # checkpoint's size at 2·10⁵ steps (Humanoid: 1.1 GB)
+    kwargs: dict[str, Any] = {
+        "learning_starts": run.learning_starts,
+        "policy": "MlpPolicy",
+        "buffer_size": min(run.steps, 1_000_000),
+    }
     if run.algo == "td3":
         dim = int(np.prod(env.action_space.shape))  # type: ignore[arg-type]
         kwargs["action_noise"] = NormalActionNoise(np.zeros(dim), 0.1 * np.ones(dim))
@@ -145,10 +164,16 @@ def _agent(run: BenchmarkRun, env: gym.Env) -> BaseAlgorithm:
 
 def train_run(run: BenchmarkRun) -> dict[str, Any]:
     """
-    Train one run, or read its result when it has finished before.
+    Train one run, or read its result when it has finished before. A run saves a checkpoint into its folder's
+    ``checkpoint/`` at the first episode's end :data:`CHECKPOINT_STEPS` steps after the last one (the agent, its
+    replay buffer, the refits' transitions and model, the counts; :class:`~sb3_safety_layer.training.EpisodeCheckpoint`)
+    and goes on from it when started again with the same settings; a run cut off before its first checkpoint, or whose
+    checkpoint has other settings, starts over. A resumed run reseeds its random streams, so it is not the
+    uninterrupted run step for step. A lock beside the folder keeps a second process from training the same run.
 
     :param run: the run
     :return: its result (what ``result.json`` holds)
+    :raises RuntimeError: another process trains the run
     """
     result_path = run.folder / RESULT_FILE
     if result_path.is_file():
@@ -166,20 +191,85 @@ def train_run(run: BenchmarkRun) -> dict[str, Any]:
         return finished
     if run.algo not in ALGOS or run.method not in METHODS:
         raise ValueError(f"expected algo in {sorted(ALGOS)} and method in {METHODS}, got {run.algo!r} and {run.method!r}")
+    run.folder.parent.mkdir(parents=True, exist_ok=True)
+    lock = FileLock(run.folder.with_name(f".{run.folder.name}.lock"))
+    try:
+        lock.acquire(timeout=0)
+    except Timeout:
+        raise RuntimeError(f"{run.folder} is being trained by another process (it holds {lock.lock_file})") from None
+    try:
+        return _train(run)
+    finally:
+        lock.release()
+
+
+class RunProgress:
+    """
+    What a run's checkpoint holds beside its callbacks' states: the run's settings, the pre-training's figures and the
+    time spent.
+
+    :param settings: the run's settings (a checkpoint of other settings is not resumed)
+    """
+
+    def __init__(self, settings: dict[str, Any]) -> None:
+        self.settings = settings
+        self.result: dict[str, Any] = {}
+        self._start = time.perf_counter()
+
+    @property
+    def seconds(self) -> float:
+        """The run's wall time so far, over all its sessions."""
+        return time.perf_counter() - self._start
+
+    def get_state(self) -> dict[str, Any]:
+        """:return: the settings, the figures so far and the wall time"""
+        return {"settings": self.settings, "result": dict(self.result), "seconds": self.seconds}
+
+    def set_state(self, state: dict[str, Any]) -> None:
+        """:param state: of :meth:`get_state`"""
+        self.result = dict(state["result"])
+        self._start = time.perf_counter() - state["seconds"]
+
+
+def _resume_point(run: BenchmarkRun, progress: RunProgress) -> tuple[dict[str, Any], dict[str, Any]] | None:
+    """
+    :return: the run's checkpoint (its progress and the callbacks' states, ``monitor.csv`` cut back to it) when it has
+        one of its settings; else None, the folder's files of an unfinished run deleted
+    """
+    checkpoint = run.folder / CHECKPOINT_FOLDER
+    if (checkpoint / "checkpoint.json").is_file():
+        found = read_checkpoint(checkpoint, run.folder / "monitor.csv")
+        if found[1]["run"]["settings"] == progress.settings:
+            return found
+    shutil.rmtree(run.folder, ignore_errors=True)
+    return None
+
+
+def _train(run: BenchmarkRun) -> dict[str, Any]:
+    """:return: the result of the run, trained (or resumed) here"""
     th.set_num_threads(1)  # and flush subnormals to zero: they slow the critic's updates by an order of magnitude
     th.set_flush_denormal(True)
+    settings = asdict(run)
+    del settings["out"]
+    progress = RunProgress(settings)
+    resumed = _resume_point(run, progress)
     run.folder.mkdir(parents=True, exist_ok=True)
-    start = time.perf_counter()
-    env: gym.Env = Monitor(run.make_env(), str(run.folder / "monitor.csv"), info_keywords=MONITOR_INFO_KEYWORDS)
+    monitor = Monitor(
+        run.make_env(), str(run.folder / "monitor.csv"), info_keywords=MONITOR_INFO_KEYWORDS, override_existing=not resumed
+    )
     metrics = SafetyMetricsCallback()
     callbacks: list[BaseCallback] = [metrics]
-    result: dict[str, Any] = {**asdict(run), "out": str(run.out)}
+    stateful: dict[str, Stateful] = {"run": progress, "metrics": metrics}
     refit: SafetyModelRefitCallback | None = None
+    env: gym.Env = monitor
     if run.method != "plain":
-        settings = pretrain_settings(run.env_id, n_steps=run.pretrain_steps, seed=run.seed)
-        model, report = pretrain_safety_model(run.make_env(), **settings)
-        model.save(run.folder / "safety_model.pt", extra={"report": report.to_dict()})
-        result.update(pretrain_r2=report.min_test_r2, pretrain_margin=report.margin)
+        if resumed:
+            model = SafetySignalModel.load(run.folder / "safety_model.pt")  # the refits' state comes with theirs
+        else:
+            pretraining = pretrain_settings(run.env_id, n_steps=run.pretrain_steps, seed=run.seed)
+            model, report = pretrain_safety_model(run.make_env(), **pretraining)
+            model.save(run.folder / "safety_model.pt", extra={"report": report.to_dict()})
+            progress.result.update(pretrain_r2=report.min_test_r2, pretrain_margin=report.margin)
         env = SafetyLayerWrapper(env, model)
         if run.refit_freq > 0:
             refit = SafetyModelRefitCallback(
@@ -190,16 +280,26 @@ def train_run(run: BenchmarkRun) -> dict[str, Any]:
                 seed=run.seed,
             )
             callbacks.append(refit)
+            stateful["refit"] = refit
         if run.method == "layer_last":
             env = ConstraintObservationWrapper(env)
             callbacks.append(LastLayerCallback())
-    agent = _agent(run, env)
-    agent.learn(run.steps, callback=callbacks)
+    checkpoint = run.folder / CHECKPOINT_FOLDER
+    if resumed:
+        monitor.t_start = time.time() - resumed[0]["elapsed"]
+        agent = load_checkpoint_agent(ALGOS[run.algo], checkpoint, env, str(run.folder / "tb"), run.seed, resumed[0])
+        for name, state in resumed[1].items():
+            stateful[name].set_state(state)
+    else:
+        agent = _agent(run, env)
+    callbacks.append(EpisodeCheckpoint(checkpoint, CHECKPOINT_STEPS, metrics, stateful, monitor, unit="steps"))
+    agent.learn(run.steps - agent.num_timesteps, callback=callbacks, reset_num_timesteps=not resumed)
     env.close()
     totals = metrics.totals
     returns = read_monitor(run.folder / "monitor.csv")["r"]
+    result: dict[str, Any] = {**asdict(run), "out": str(run.out), **progress.result}
     result.update(
-        seconds=time.perf_counter() - start,
+        seconds=progress.seconds,
         episodes=len(returns),
         cumulative_cost=totals.cost,
         over_limit_share=totals.cost / max(totals.steps, 1),
@@ -211,9 +311,11 @@ def train_run(run: BenchmarkRun) -> dict[str, Any]:
     if refit is not None:
         result["refits"] = refit.history
         refit.models[0].save(run.folder / "safety_model_refit.pt")  # as the last refit left it
+    result_path = run.folder / RESULT_FILE
     tmp = result_path.with_suffix(".tmp")
     tmp.write_text(json.dumps(result, indent=1))
     tmp.replace(result_path)
+    shutil.rmtree(checkpoint, ignore_errors=True)
     return result
 
 

@@ -1,5 +1,6 @@
 import copy
 import csv
+import pickle
 
 import gymnasium as gym
 import numpy as np
@@ -191,3 +192,25 @@ def test_restandardise_rescales_only_the_inputs_moved_far():
     assert model.restandardise(obs) == 2
     np.testing.assert_allclose(model.obs_std.numpy(), [1.0, 1.0, 11.0], rtol=0.06)
     assert not np.allclose(model.predict(obs[:1])[0], g_before)  # the cached numpy weights follow
+
+
+def test_a_resumed_refit_goes_on_with_the_refitted_model_its_transitions_and_its_period():
+    model = wrong_model()
+    agent = TD3("MlpPolicy", SafetyLayerWrapper(gym.make("Ball1D-v0"), model), learning_starts=10_000, seed=0)
+    settings = dict(refit_freq=600, min_samples=500, epochs=20, learning_rate=3e-3)
+    callback = SafetyModelRefitCallback(**settings)
+    agent.learn(900, callback=callback)  # one refit, at step 600
+    state = pickle.loads(pickle.dumps(callback.get_state()))  # as a checkpoint keeps it
+    # the resumed run: the pre-trained model again, a new agent
+    fresh = wrong_model()
+    agent = TD3("MlpPolicy", SafetyLayerWrapper(gym.make("Ball1D-v0"), fresh), learning_starts=10_000, seed=1)
+    resumed = SafetyModelRefitCallback(**settings)
+    resumed.set_state(state)
+    agent.learn(10, callback=resumed)
+    data = collect_transitions("Ball1D-v0", 1_000, seed=11)
+    assert evaluate_fit(fresh, data)[1] == pytest.approx(evaluate_fit(model, data)[1])  # the refitted weights
+    assert np.array_equal(fresh.margin, model.margin)
+    assert len(resumed.history) == 1 and len(resumed.recent_transitions()) == 910
+    agent.learn(300, callback=resumed, reset_num_timesteps=False)
+    # the period goes on from the 300 steps since the first refit: the second comes 290 steps later, on 1200
+    assert len(resumed.history) == 2 and resumed.history[1]["safety/refit_samples"] == 1_200

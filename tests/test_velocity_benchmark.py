@@ -2,12 +2,15 @@ import csv
 import json
 
 import pytest
+from filelock import FileLock
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-from sb3_safety_layer import SafetySignalModel
+from sb3_safety_layer import SafetySignalModel, velocity_benchmark
 from sb3_safety_layer.calibration import TRIGGER_ALPHA
 from sb3_safety_layer.cli import main
-from sb3_safety_layer.velocity_benchmark import cost_table, summary_table
+from sb3_safety_layer.results import read_monitor
+from sb3_safety_layer.training import EpisodeCheckpoint
+from sb3_safety_layer.velocity_benchmark import BenchmarkRun, cost_table, summary_table, train_run
 
 pytest.importorskip("mujoco", reason="the velocity benchmark needs the mujoco extra")
 
@@ -125,3 +128,42 @@ def test_velocity_on_a_ray_cluster_with_the_period_alone_and_the_near_margin(tmp
     (refit,) = result["refits"]  # the period's, at step 600
     assert refit["safety/refit_triggered"] == 0.0 and refit["safety/refit_seconds"] > 0
     assert "SB3SafeHopperVelocity-v0 | SAC | layer" in (out / "summary.md").read_text()
+
+
+class CutOff(Exception):
+    """The end of a session: the process stops."""
+
+
+def test_a_velocity_run_cut_off_goes_on_from_its_checkpoint(tmp_path, monkeypatch):
+    run = BenchmarkRun("SB3SafeHopperVelocity-v0", "sac", "layer_last", 0, 900, tmp_path, 100, 600, 300, 500)
+    stale = run.folder / "tb" / "SAC_1" / "stale"  # the files of a run cut off before its first checkpoint
+    stale.parent.mkdir(parents=True)
+    stale.touch()
+    monkeypatch.setattr(velocity_benchmark, "CHECKPOINT_STEPS", 550)
+    on_step = EpisodeCheckpoint._on_step
+
+    def cut_off_after_the_checkpoint(self):
+        if self._saved_at and self.num_timesteps >= self._saved_at + 60:
+            raise CutOff
+        return on_step(self)
+
+    monkeypatch.setattr(EpisodeCheckpoint, "_on_step", cut_off_after_the_checkpoint)
+    with pytest.raises(CutOff):
+        train_run(run)
+    monkeypatch.setattr(EpisodeCheckpoint, "_on_step", on_step)
+    progress = json.loads((run.folder / "checkpoint" / "checkpoint.json").read_text())
+    assert not stale.exists() and not (run.folder / "result.json").exists() and progress["timesteps"] >= 550
+    assert len(read_monitor(run.folder / "monitor.csv")["l"]) > progress["episodes"]  # episodes past the checkpoint
+    with FileLock(run.folder.with_name(".seed_0.lock")), pytest.raises(RuntimeError, match="another process"):
+        train_run(run)
+    result = train_run(run)
+    episodes = read_monitor(run.folder / "monitor.csv")
+    assert result["episodes"] == len(episodes["l"]) and episodes["l"].sum() <= 900  # cut back to the checkpoint
+    assert [refit["timesteps"] for refit in result["refits"]] == [500.0, 800.0]  # the first from before the cut
+    assert result["pretrain_r2"] is not None and result["seconds"] > progress["elapsed"]
+    (tb_run,) = {path.parent for path in (run.folder / "tb").glob("*/events.out.tfevents.*")}  # one run, gone on
+    accumulator = EventAccumulator(str(tb_run))
+    accumulator.Reload()
+    steps = [event.step for event in accumulator.Scalars("safety/cumulative_violations")]
+    assert min(steps) < progress["timesteps"] < max(steps)
+    assert not (run.folder / "checkpoint").exists()
