@@ -290,6 +290,7 @@ def _train(run: BenchmarkRun) -> dict[str, Any]:
         agent = load_checkpoint_agent(ALGOS[run.algo], checkpoint, env, str(run.folder / "tb"), run.seed, resumed[0])
         for name, state in resumed[1].items():
             stateful[name].set_state(state)
+        progress.result["resumed_at"] = [*progress.result.get("resumed_at", []), agent.num_timesteps]
     else:
         agent = _agent(run, env)
     callbacks.append(EpisodeCheckpoint(checkpoint, CHECKPOINT_STEPS, metrics, stateful, monitor, unit="steps"))

@@ -161,6 +161,7 @@ def test_a_velocity_run_cut_off_goes_on_from_its_checkpoint(tmp_path, monkeypatc
     assert result["episodes"] == len(episodes["l"]) and episodes["l"].sum() <= 900  # cut back to the checkpoint
     assert [refit["timesteps"] for refit in result["refits"]] == [500.0, 800.0]  # the first from before the cut
     assert result["pretrain_r2"] is not None and result["seconds"] > progress["elapsed"]
+    assert result["resumed_at"] == [progress["timesteps"]]
     (tb_run,) = {path.parent for path in (run.folder / "tb").glob("*/events.out.tfevents.*")}  # one run, gone on
     accumulator = EventAccumulator(str(tb_run))
     accumulator.Reload()
