@@ -11,7 +11,8 @@ components the box left free.
 
 An optional penalty on the proposal beyond the linearised constraints, ``κ · mean_b ‖[(c + h + margin + g mu) / ‖g‖ + ε]₊‖₂``
 (the "+" variants of Kasaura et al. 2023, with ε = 0), is added to the actor loss by its gradient, taken before the
-tanh squashing: a saturated tanh would otherwise pass none of it. With ε > 0 it starts a distance ε inside each row,
+tanh squashing of a deterministic actor where it pulls the proposal inwards (a saturated tanh would otherwise pass
+none of it), through the tanh's slope where it pushes it further out. With ε > 0 it starts a distance ε inside each row,
 so that a proposal the critic pushes against a row settles inside it rather than on it.
 """
 
@@ -82,6 +83,18 @@ def _inverse(lhs: np.ndarray) -> np.ndarray:
         return np.linalg.inv(lhs)
     except np.linalg.LinAlgError:
         return np.linalg.pinv(lhs)
+
+
+def _before_tanh(gradient: np.ndarray, squashed: np.ndarray) -> np.ndarray:
+    """
+    :param gradient: a gradient with respect to the squashed actions ``tanh(x)`` (B, d)
+    :param squashed: those actions
+    :return: the gradient to add to ``x``: the same where a descent step moves ``x`` towards 0, times the tanh's slope
+        where it moves ``x`` further out. Straight through both ways, a row that no action in the box can meet pushed
+        a saturated ``x`` out without bound, past any slope the critic's gradient could bring back (TD3 on Hopper:
+        ``x`` in the thousands, a constant action, episodes of 7 steps; ``docs/VELOCITY.md``)
+    """
+    return np.where(gradient * squashed < 0, gradient * (1.0 - squashed * squashed), gradient)
 
 
 class SafetyCorrection:
@@ -177,8 +190,10 @@ class SafetyCorrection:
         """
         :param obs: observations with the constraint values appended (B, obs_dim + K)
         :param actions: the proposed actions in [-1, 1] (B, d)
-        :param pre_squash: the actions before the tanh, where the penalty's gradient is added (its value is that of
-            ``actions``); None: no penalty
+        :param pre_squash: the actions before the tanh (``actions`` is their tanh), where the penalty's gradient is
+            added: straight through the tanh where it pulls a proposal inwards, times the tanh's slope where it would
+            push one further out; ``actions`` itself to add it to the squashed actions (SAC's sample, whose tanh
+            autograd then passes); None: no penalty
         :return: the corrected actions (B, d), differentiable with respect to ``actions``; ``actions`` itself before
             :meth:`bind`
         """
@@ -189,6 +204,8 @@ class SafetyCorrection:
         extra = None
         if self.penalty and pre_squash is not None and pre_squash.requires_grad:
             extra = self._penalty_gradient(mu, offset, g)
+            if pre_squash is not actions:
+                extra = _before_tanh(extra, mu)
         corrected = self._correct(actions, mu, offset, g) if self.last_layer else actions
         if extra is not None:
             self._add_penalty(corrected, pre_squash, extra)  # type: ignore[arg-type]

@@ -125,10 +125,12 @@ def test_the_corrections_value_is_the_env_layers():
         np.testing.assert_allclose(out[i], executed, atol=1e-6)
 
 
-def test_the_penalty_reaches_a_saturated_tanh():
+def test_the_penalty_reaches_a_saturated_tanh_only_inwards():
+    """Straight through the tanh where it pulls inwards, through its slope where it would push further out."""
     correction = _correction(penalty=1.0, last_layer=False)
     obs, _ = _inputs(correction)
-    pre_squash = th.full((len(obs), 3), 10.0, dtype=th.float64, requires_grad=True)  # tanh' ~ 8e-9
+    signs = th.where(th.arange(len(obs) * 3).reshape(-1, 3) % 2 == 0, 1.0, -1.0).to(th.float64)
+    pre_squash = (10.0 * signs).requires_grad_(True)  # tanh' ~ 8e-9
     out = correction(obs, th.tanh(pre_squash), pre_squash)
     assert th.equal(out, th.tanh(pre_squash))  # no correction without the last layer
     out.sum().mul(0.0).backward()
@@ -136,8 +138,12 @@ def test_the_penalty_reaches_a_saturated_tanh():
     mu = th.tanh(pre_squash.detach()).requires_grad_(True)
     excess = th.relu((offset + (g @ mu.unsqueeze(-1)).squeeze(-1)) / g.norm(dim=2))
     excess.norm(dim=1).mean().backward()
-    assert mu.grad is not None and mu.grad.abs().sum() > 0
-    th.testing.assert_close(pre_squash.grad, mu.grad)
+    assert mu.grad is not None and pre_squash.grad is not None
+    outward = mu.grad * signs < 0  # a descent step would move pre_squash further from 0
+    inward = (mu.grad * signs > 0).sum()
+    assert outward.sum() > 10 and inward > 10
+    th.testing.assert_close(pre_squash.grad[~outward], mu.grad[~outward])
+    th.testing.assert_close(pre_squash.grad[outward], mu.grad[outward] * (1 - th.tanh(pre_squash.detach()[outward]) ** 2))
     assert correction.last_penalty == pytest.approx(float(excess.detach().norm(dim=1).mean()))
 
 
