@@ -225,12 +225,10 @@ def train_safety_model(
     :param writer: a TensorBoard ``SummaryWriter`` for the loss, or None
     :param tag: the loss's TensorBoard tag
     """
-    tensors = _tensors(data)
-    # foreach: one kernel per step for all of the model's tensors (the same numbers as the default per-tensor loop)
-    optimizer = th.optim.Adam(model.parameters(), lr=learning_rate, foreach=True)
+    obs, actions, delta, valid = _tensors(data)
+    optimizer = th.optim.Adam(model.parameters(), lr=learning_rate)
     scale = model.delta_scale
-    size = len(tensors[0])
-    n_batches = math.ceil(size / batch_size)
+    n_batches = math.ceil(len(obs) / batch_size)
     scheduler = th.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=epochs * n_batches)
     epoch_iter: Any = range(epochs)
     if progress_bar:
@@ -239,22 +237,20 @@ def train_safety_model(
         epoch_iter = tqdm(epoch_iter, desc="pre-training the safety-signal model", unit="epoch")
     model.train()
     for epoch in epoch_iter:
-        # one shuffled copy per epoch, cut into batches: the batches of indexing each, in one copy per tensor
-        order = th.randperm(size, generator=generator)
-        obs, actions, delta, valid = (tensor[order] for tensor in tensors)
+        order = th.randperm(len(obs), generator=generator)
         total = 0.0
-        for start in range(0, size, batch_size):
-            batch = slice(start, start + batch_size)
+        for start in range(0, len(obs), batch_size):
+            index = order[start : start + batch_size]
             # Eq. (3) of Dalal et al. 2018, each constraint's error measured in units of its typical change
-            error = (model.predict_delta(obs[batch], actions[batch]) - delta[batch]) * valid[batch] / scale
+            error = (model.predict_delta(obs[index], actions[index]) - delta[index]) * valid[index] / scale
             loss = error.pow(2).mean()
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
             scheduler.step()
-            total += loss.item() * len(error)
+            total += loss.item() * len(index)
         if writer is not None:
-            writer.add_scalar(tag, total / size, epoch)
+            writer.add_scalar(tag, total / len(obs), epoch)
     model.eval()
 
 
