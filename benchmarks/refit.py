@@ -34,10 +34,12 @@ except ModuleNotFoundError:  # a source checkout without `pip install -e .`
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from sb3_safety_layer import SafetySignalModel
 from sb3_safety_layer.callbacks import SafetyModelRefitCallback
+from sb3_safety_layer.envs import VELOCITY_ENV_IDS
 from sb3_safety_layer.infos import constraint_values
 from sb3_safety_layer.pretraining import pretrain_settings
 
-ROBOTS = ("HalfCheetah", "Hopper", "Walker2d", "Ant", "Swimmer", "Humanoid")
+#: the robots by their names in the velocity env ids (``SB3Safe<robot>Velocity-v0``)
+ROBOTS = tuple(env_id.removeprefix("SB3Safe").removesuffix("Velocity-v0") for env_id in VELOCITY_ENV_IDS)
 RESULTS = Path(__file__).resolve().parents[1] / "docs" / "results" / "velocity"
 
 
