@@ -59,14 +59,14 @@ def _callback(env_id: str) -> SafetyModelRefitCallback:
 
 def _fill(callback: SafetyModelRefitCallback) -> None:
     """Fill the callback's window with random transitions of its model's shapes."""
-    model, rng = callback.models[0], np.random.default_rng(0)
-    k = model.num_constraints
-    window = []
-    for _ in range(callback.buffer_size):
-        constraints = rng.standard_normal(k)
-        obs = rng.standard_normal(model.obs_dim).astype(np.float32)
-        action = rng.uniform(-1, 1, model.action_dim).astype(np.float32)
-        window.append((obs, action, constraints, constraints + 0.01 * rng.standard_normal(k)))
+    model, rng, n = callback.models[0], np.random.default_rng(0), callback.buffer_size
+    constraints = rng.standard_normal((n, model.num_constraints))
+    window = [
+        rng.standard_normal((n, model.obs_dim)).astype(np.float32),
+        rng.uniform(-1, 1, (n, model.action_dim)).astype(np.float32),
+        constraints,
+        constraints + 0.01 * rng.standard_normal(constraints.shape),
+    ]
     callback.set_state({"window": window, "history": [], "since_refit": 0, "triggered": False, "trigger": None, "model": None})
 
 

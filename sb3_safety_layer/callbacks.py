@@ -871,6 +871,56 @@ def find_safety_models(venv: VecEnv) -> list[SafetySignalModel]:
     return models
 
 
+class TransitionWindow:
+    """
+    The newest ``size`` transitions ``(s, a, c(s), c(s'))`` in arrays allocated at the first one (a ring: one row
+    written a step, none moved), read oldest first.
+
+    :param size: the number of transitions kept
+    """
+
+    def __init__(self, size: int) -> None:
+        self.size = size
+        self._columns: list[np.ndarray] = []
+        self._next = 0
+        self._count = 0
+
+    def __len__(self) -> int:
+        return self._count
+
+    def append(self, *row: np.ndarray) -> None:
+        """
+        Keep one transition (the oldest goes when the window is full).
+
+        :param row: its arrays, of the first transition's shapes (stored in its dtypes)
+        """
+        if not self._columns:
+            self._columns = [np.empty((self.size, *np.shape(value)), dtype=np.asarray(value).dtype) for value in row]
+        for column, value in zip(self._columns, row, strict=True):
+            column[self._next] = value
+        self._next = (self._next + 1) % self.size
+        self._count = min(self._count + 1, self.size)
+
+    def columns(self) -> list[np.ndarray]:
+        """:return: a copy of each of the arrays, its kept rows oldest first"""
+        if self._count < self.size:
+            return [column[: self._count].copy() for column in self._columns]
+        return [np.roll(column, -self._next, axis=0) for column in self._columns]
+
+    def load(self, columns: list[np.ndarray] | tuple[np.ndarray, ...]) -> None:
+        """
+        Replace the kept transitions by the newest ``size`` rows of ``columns`` (what :meth:`columns` returned).
+
+        :param columns: the arrays, rows oldest first
+        """
+        newest = [np.asarray(column)[-self.size :] for column in columns]
+        self._count = len(newest[0]) if newest else 0
+        self._columns = [np.empty((self.size, *column.shape[1:]), dtype=column.dtype) for column in newest]
+        for column, rows in zip(self._columns, newest, strict=True):
+            column[: self._count] = rows
+        self._next = self._count % self.size
+
+
 class SafetyModelRefitCallback(BaseCallback):
     """
     Refit the safety-signal model (g, h and the calibrated margin) on the agent's own recent transitions while it
@@ -972,7 +1022,7 @@ class SafetyModelRefitCallback(BaseCallback):
         self.seed = int(seed)
         self.history: list[dict[str, float]] = []
         self.models: list[SafetySignalModel] = []
-        self._window: deque[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = deque(maxlen=buffer_size)
+        self._window = TransitionWindow(buffer_size)
         self._pending: list[tuple[np.ndarray, np.ndarray]] = []
         self._since_refit = 0
         self._restored_model: dict[str, Any] | None = None
@@ -984,7 +1034,7 @@ class SafetyModelRefitCallback(BaseCallback):
         """
         model = self.models[0]
         return {
-            "window": list(self._window),
+            "window": self._window.columns(),
             "history": [dict(record) for record in self.history],
             "since_refit": self._since_refit,
             "triggered": self._triggered,
@@ -998,7 +1048,10 @@ class SafetyModelRefitCallback(BaseCallback):
 
         :param state: the state
         """
-        self._window = deque(state["window"], maxlen=self.buffer_size)
+        window = state["window"]
+        if window and isinstance(window[0], tuple):  # a checkpoint written before 2026-12-25: one tuple per transition
+            window = [np.stack(column) for column in zip(*window, strict=True)]
+        self._window.load(window)
         self.history = [dict(record) for record in state["history"]]
         self._since_refit, self._triggered, self.trigger = state["since_refit"], state["triggered"], state["trigger"]
         self._pending = []  # the resumed run starts with a reset
@@ -1044,7 +1097,7 @@ class SafetyModelRefitCallback(BaseCallback):
                 )
             obs, constraints = self._pending[i]
             next_constraints = constraint_values(info, f"step info of env {i}")
-            self._window.append((obs, np.asarray(info[ACTION_EXECUTED], dtype=np.float32), constraints, next_constraints))
+            self._window.append(obs, np.asarray(info[ACTION_EXECUTED], dtype=np.float32), constraints, next_constraints)
             if self.trigger is not None and SAFETY_PREDICTED_CONSTRAINT_VALUES in info:
                 self._test_margin(next_constraints, info[SAFETY_PREDICTED_CONSTRAINT_VALUES])
             if dones[i]:
@@ -1075,8 +1128,10 @@ class SafetyModelRefitCallback(BaseCallback):
 
     def recent_transitions(self) -> Transitions:
         """:return: the kept transitions, with only the one-step rows valid"""
+        if not len(self._window):
+            raise ValueError("no transitions kept yet: the refit needs the callback to have seen training steps")
         model = self.models[0]
-        obs, actions, constraints, next_constraints = (np.stack(column) for column in zip(*self._window, strict=True))
+        obs, actions, constraints, next_constraints = self._window.columns()
         n, k = constraints.shape
         valid = np.zeros((n, model.num_outputs), dtype=bool)
         valid[:, :k] = True

@@ -12,7 +12,7 @@ from stable_baselines3.common.logger import configure
 from stable_baselines3.common.vec_env import SubprocVecEnv
 
 from sb3_safety_layer import SafetyLayerWrapper, SafetySignalModel, collect_transitions, pretrain_safety_model
-from sb3_safety_layer.callbacks import SafetyModelRefitCallback, find_safety_models
+from sb3_safety_layer.callbacks import SafetyModelRefitCallback, TransitionWindow, find_safety_models
 from sb3_safety_layer.pretraining import evaluate_fit
 
 
@@ -214,3 +214,35 @@ def test_a_resumed_refit_goes_on_with_the_refitted_model_its_transitions_and_its
     agent.learn(300, callback=resumed, reset_num_timesteps=False)
     # the period goes on from the 300 steps since the first refit: the second comes 290 steps later, on 1200
     assert len(resumed.history) == 2 and resumed.history[1]["safety/refit_samples"] == 1_200
+
+
+def test_the_window_keeps_the_newest_transitions_oldest_first():
+    rng = np.random.default_rng(0)
+    rows = [(rng.normal(size=3).astype(np.float32), rng.normal(size=(1, 2)), rng.normal(size=2)) for _ in range(17)]
+    window = TransitionWindow(5)
+    for count, row in enumerate(rows, start=1):
+        window.append(*row)
+        kept = rows[max(0, count - 5) : count]
+        for column, expected in zip(window.columns(), zip(*kept, strict=True), strict=True):
+            np.testing.assert_array_equal(column, np.stack(expected))
+            assert column.dtype == expected[0].dtype
+    assert len(window) == 5
+    again = TransitionWindow(3)
+    again.load(window.columns())  # the newest 3 of the 5, and it goes on from there
+    again.append(*rows[0])
+    expected = [np.stack(column) for column in zip(*rows[-2:], rows[0], strict=True)]
+    for column, want in zip(again.columns(), expected, strict=True):
+        np.testing.assert_array_equal(column, want)
+
+
+def test_a_refit_reads_a_checkpoint_of_one_tuple_per_transition():
+    """The window's state before 2026-12-25 was a list of tuples; a checkpoint of then still resumes."""
+    callback = SafetyModelRefitCallback()
+    rows = [(np.full(3, i, np.float32), np.full(1, i, np.float32), np.full(2, i), np.full(2, i + 1.0)) for i in range(4)]
+    state = {"window": rows, "history": [], "since_refit": 0, "triggered": False, "trigger": None, "model": None}
+    callback.set_state(state)
+    columns = callback._window.columns()
+    np.testing.assert_array_equal(columns[0][:, 0], [0, 1, 2, 3])
+    np.testing.assert_array_equal(columns[3][:, 0], [1, 2, 3, 4])
+    with pytest.raises(ValueError, match="no transitions kept yet"):
+        SafetyModelRefitCallback().recent_transitions()
